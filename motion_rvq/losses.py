@@ -1,0 +1,64 @@
+"""The seed card's training objective, as true masked means (contract deviation 3)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from motion_rvq.features.layout import ROOT
+from motion_rvq.model.masking import check_mask
+
+
+def masked_smooth_l1(pred: Tensor, target: Tensor, mask: Tensor | None) -> Tensor:
+    """SmoothL1 (beta 1) of (B, C, N) tensors, averaged over the real elements only.
+
+    mask (B, N) bool: the mean is sum(error at real frames) / (real frames x C).
+    """
+    if mask is None:
+        return F.smooth_l1_loss(pred, target)
+    m = mask.unsqueeze(1).to(pred.dtype)
+    error = F.smooth_l1_loss(pred, target, reduction="none")
+    count = m.sum() * pred.shape[1]
+    return (error * m).sum() / count.clamp_min(1)
+
+
+def temporal_difference(x: Tensor) -> Tensor:
+    """(B, C, N) -> (B, C, N - 1): x[t + 1] - x[t]."""
+    return x[..., 1:] - x[..., :-1]
+
+
+def compute_rvq_loss(
+    recon: Tensor,
+    motion: Tensor,
+    commit: Tensor,
+    mask: Tensor | None = None,
+    global_weight: float = 1.5,
+    vel_weight: float = 2.0,
+    commit_weight: float = 0.02,
+    root: slice = ROOT,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """loss = rec + global_weight * global + vel_weight * vel + commit_weight * commit.
+
+    recon, motion: (B, D, N); commit: the quantizer's commitment loss (scalar); mask (B, N) bool.
+    - rec: SmoothL1 over every feature;
+    - global: SmoothL1 over the root features (`root`, dims 0..3: yaw velocity, xz velocity, height);
+    - vel: SmoothL1 of frame-to-frame differences, counted where both frames are real.
+    Returns (loss, parts) where parts holds detached `loss`, `rec`, `global`, `vel`, `commit`.
+    """
+    if recon.shape != motion.shape or recon.dim() != 3:
+        raise ValueError(
+            f"recon {tuple(recon.shape)} and motion {tuple(motion.shape)} must both be (B, D, N)"
+        )
+    mask = check_mask(mask, motion.shape[0], motion.shape[2])
+    rec = masked_smooth_l1(recon, motion, mask)
+    glob = masked_smooth_l1(recon[:, root], motion[:, root], mask)
+    pair_mask = None if mask is None else mask[:, 1:] & mask[:, :-1]
+    if motion.shape[2] > 1:
+        vel = masked_smooth_l1(temporal_difference(recon), temporal_difference(motion), pair_mask)
+    else:
+        vel = recon.new_zeros(())
+    commit = torch.as_tensor(commit, dtype=rec.dtype, device=rec.device)
+    total = rec + global_weight * glob + vel_weight * vel + commit_weight * commit
+    parts = {"loss": total, "rec": rec, "global": glob, "vel": vel, "commit": commit}
+    return total, {k: v.detach() for k, v in parts.items()}

@@ -1,0 +1,120 @@
+"""The seed card's convolutional encoder and decoder.
+
+Each block is Conv1d(kernel 3) -> ReLU -> BatchNorm, the BatchNorm counting real frames only
+and zeroing padded ones, so padding never reaches a real frame through the next kernel.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from motion_rvq._checks import check_int, check_power_of_two
+from motion_rvq.model.masking import downsample_mask, upsample_mask
+from motion_rvq.model.norm import MaskedBatchNorm1d
+
+
+class ConvBlock(nn.Module):
+    """Conv1d (or ConvTranspose1d, stride 2) -> ReLU -> masked BatchNorm. x: (B, C_in, N)."""
+
+    def __init__(
+        self, in_channels: int, out_channels: int, *, stride: int = 1, transposed: bool = False
+    ) -> None:
+        super().__init__()
+        if transposed:
+            self.conv: nn.Module = nn.ConvTranspose1d(
+                in_channels, out_channels, 3, stride=2, padding=1, output_padding=1
+            )
+        else:
+            self.conv = nn.Conv1d(in_channels, out_channels, 3, stride=stride, padding=1)
+        self.norm = MaskedBatchNorm1d(out_channels)
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        """mask: (B, N_out) bool for the block's output resolution, or None."""
+        return self.norm(torch.relu(self.conv(x)), mask)
+
+
+def _num_blocks(num_layers: int, strided: int) -> int:
+    return max(num_layers, strided + 1)
+
+
+class MotionEncoder(nn.Module):
+    """(B, input_dim, N) -> (B, latent_dim, N / ratio).
+
+    Channels input_dim -> hidden -> ... -> hidden -> latent_dim over `num_layers` blocks (more
+    when the ratio needs them); the first log2(ratio) blocks have stride 2.
+    """
+
+    def __init__(
+        self,
+        input_dim: int = 263,
+        latent_dim: int = 256,
+        hidden_dim: int = 512,
+        downsampling_ratio: int = 4,
+        num_layers: int = 4,
+    ) -> None:
+        super().__init__()
+        check_int("input_dim", input_dim, 1)
+        check_int("latent_dim", latent_dim, 1)
+        check_int("hidden_dim", hidden_dim, 1)
+        check_power_of_two("downsampling_ratio", downsampling_ratio)
+        check_int("num_layers", num_layers, 1)
+        self.input_dim = input_dim
+        self.downsampling_ratio = downsampling_ratio
+        strided = downsampling_ratio.bit_length() - 1
+        n = _num_blocks(num_layers, strided)
+        channels = [input_dim] + [hidden_dim] * (n - 1) + [latent_dim]
+        self.blocks = nn.ModuleList(
+            ConvBlock(channels[i], channels[i + 1], stride=2 if i < strided else 1) for i in range(n)
+        )
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """x: (B, input_dim, N), N a multiple of the ratio, zero at padded frames; mask (B, N).
+
+        Returns z (B, latent_dim, N / ratio), zero at padded steps, and its mask (B, N / ratio).
+        """
+        for block in self.blocks:
+            if mask is not None and block.conv.stride[0] == 2:
+                mask = downsample_mask(mask)
+            x = block(x, mask)
+        return x, mask
+
+
+class MotionDecoder(nn.Module):
+    """(B, latent_dim, n) -> (B, output_dim, n * ratio).
+
+    log2(ratio) ConvTranspose1d blocks (stride 2) upsample first, stride-1 blocks follow, and a
+    final Conv1d to output_dim has no activation.
+    """
+
+    def __init__(
+        self,
+        output_dim: int = 263,
+        latent_dim: int = 256,
+        hidden_dim: int = 512,
+        upsampling_ratio: int = 4,
+        num_layers: int = 4,
+    ) -> None:
+        super().__init__()
+        check_int("output_dim", output_dim, 1)
+        check_int("latent_dim", latent_dim, 1)
+        check_int("hidden_dim", hidden_dim, 1)
+        check_power_of_two("upsampling_ratio", upsampling_ratio)
+        check_int("num_layers", num_layers, 2)
+        self.upsampling_ratio = upsampling_ratio
+        strided = upsampling_ratio.bit_length() - 1
+        n = _num_blocks(num_layers, strided + 1) - 1  # blocks before the final conv
+        channels = [latent_dim] + [hidden_dim] * n
+        self.blocks = nn.ModuleList(
+            ConvBlock(channels[i], channels[i + 1], transposed=i < strided) for i in range(n)
+        )
+        self.out = nn.Conv1d(hidden_dim, output_dim, 3, padding=1)
+
+    def forward(self, q: Tensor, mask: Tensor | None = None) -> Tensor:
+        """q: (B, latent_dim, n), zero at padded steps; mask: (B, n) bool or None."""
+        for block in self.blocks:
+            if mask is not None and isinstance(block.conv, nn.ConvTranspose1d):
+                mask = upsample_mask(mask)
+            q = block(q, mask)
+        y = self.out(q)
+        return y if mask is None else y * mask.unsqueeze(1).to(y.dtype)
