@@ -12,6 +12,7 @@ or the commitment loss (contract deviation 2).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -51,20 +52,24 @@ def code_usage(counts: Tensor) -> Tensor:
     return (counts > 0).float().mean()
 
 
-def flatten_steps(z: Tensor, mask: Tensor | None) -> Tensor:
-    """(B, d, n) -> a new contiguous (M, d) matrix of the real steps (M = B n without a mask)."""
+def flatten_steps(z: Tensor, mask: Tensor | None, out: Tensor | None = None) -> Tensor:
+    """(B, d, n) -> a contiguous (M, d) matrix of the real steps (M = B n without a mask).
+
+    Without a mask the rows are written into `out` when given (a reusable workspace).
+    """
     b, d, n = z.shape
     if mask is not None:
         return z.transpose(1, 2)[mask]
-    out = torch.empty((b, n, d), dtype=z.dtype, device=z.device)
-    out.copy_(z.transpose(1, 2))
-    return out.view(b * n, d)
+    if out is None:
+        out = torch.empty((b * n, d), dtype=z.dtype, device=z.device)
+    out.view(b, n, d).copy_(z.transpose(1, 2))
+    return out
 
 
 def unflatten_steps(x: Tensor, mask: Tensor | None, b: int, n: int) -> Tensor:
-    """(M, d) -> (B, d, n), zero at padded steps (a transposed view, no copy without a mask)."""
+    """(M, d) -> (B, d, n) in (B, n, d) memory order, zero at padded steps (a view without a mask)."""
     if mask is None:
-        return x.view(b, n, -1).transpose(1, 2)
+        return x.view(b, n, x.shape[1]).transpose(1, 2)
     full = x.new_zeros((b, n, x.shape[1]))
     full[mask] = x
     return full.transpose(1, 2)
@@ -77,6 +82,29 @@ def unflatten_indices(idx: Tensor, mask: Tensor | None, b: int, n: int) -> Tenso
     full = idx.new_full((b, n), -1)
     full[mask] = idx
     return full
+
+
+class Workspace:
+    """Reusable scratch tensors for the quantizer's hot loop.
+
+    Fresh multi-megabyte tensors cost page faults on every call (more than the arithmetic on
+    them here); the loop's internal temporaries live in these buffers instead. Nothing that
+    leaves the quantizer (outputs, tensors kept for backward) is ever taken from here.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        numel = math.prod(shape)
+        buf = self._buffers.get(name)
+        if buf is None or buf.numel() < numel or buf.dtype != like.dtype or buf.device != like.device:
+            buf = torch.empty(numel, dtype=like.dtype, device=like.device)
+            self._buffers[name] = buf
+        return buf[:numel].view(shape)
+
+    def clear(self) -> None:
+        self._buffers.clear()
 
 
 # --------------------------------------------------------------------------- one codebook
@@ -115,6 +143,7 @@ class VectorQuantizer(nn.Module):
         self.register_buffer("cluster_size", torch.ones(num_embeddings))
         self.register_buffer("embed_sum", self.codebook.clone())
         self.register_buffer("initialized", torch.tensor(False))
+        self.workspace = Workspace()
 
     def extra_repr(self) -> str:
         return (
@@ -176,7 +205,10 @@ class VectorQuantizer(nn.Module):
 
     def forward(self, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """z (B, d, n) -> (quantized (B, d, n), indices (B, n) with -1 at padding, commitment loss)."""
-        q, tokens, commit = residual_quantize(z, mask, [self], update=self.training)
+        if z.dim() != 3 or z.shape[1] != self.dim:
+            raise ValueError(f"z has shape {tuple(z.shape)}: expected (batch, latent_dim={self.dim}, steps)")
+        mask = check_mask(mask, z.shape[0], z.shape[2])
+        q, tokens, commit = residual_quantize(z, mask, [self], update=self.training, workspace=self.workspace)
         return q, tokens[0], commit
 
 
@@ -204,24 +236,21 @@ class _ResidualSTE(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, z, mask, layers, update, stats):
+    def forward(ctx, z, mask, layers, update, stats, workspace):
         ctx.set_materialize_grads(False)
         b, d, n = z.shape
-        r = flatten_steps(z, mask)  # (M, d), becomes each layer's residual in turn
-        m = r.shape[0]
+        r = flatten_steps(z, mask, None if mask is not None else workspace.get("residual", (b * n, d), z))
+        m = r.shape[0]  # r becomes each layer's residual in turn
         need_grad = ctx.needs_input_grad[0]
         residual_sum = torch.zeros_like(r) if need_grad else None
-        scores = r.new_empty((m, layers[0].num_embeddings))
-        quantized = None
+        codes = workspace.get("codes", (m, d), r)
         commit = z.new_zeros(())
         tokens = []
         for layer in layers:
             if update and not bool(layer.initialized) and m > 0:
                 layer.initialize_from(r)
-            if scores.shape[1] != layer.num_embeddings:
-                scores = r.new_empty((m, layer.num_embeddings))
-            idx = layer.nearest(r, scores)
-            codes = layer.lookup(idx)
+            idx = layer.nearest(r, workspace.get("scores", (m, layer.num_embeddings), r))
+            torch.index_select(layer.codebook, 0, idx, out=codes)
             if update and m > 0:
                 counts, restarted = layer.update(r, idx)
             else:
@@ -230,24 +259,30 @@ class _ResidualSTE(torch.autograd.Function):
             stats.counts.append(counts)
             stats.restarted.append(restarted)
             r.sub_(codes)
-            quantized = codes if quantized is None else quantized.add_(codes)
-            if m > 0:
-                commit = commit + layer.commitment_cost * torch.dot(r.view(-1), r.view(-1)) / (m * d)
+            if m > 0 and layer.commitment_cost > 0:
+                flat = r.view(-1)
+                commit = commit + torch.dot(flat, flat) * (layer.commitment_cost / (m * d))
             if residual_sum is not None:
                 residual_sum.add_(r, alpha=layer.commitment_cost)
             tokens.append(unflatten_indices(idx, mask, b, n))
         if residual_sum is not None:
-            ctx.residual_sum = unflatten_steps(residual_sum.mul_(2.0 / max(m * d, 1)), mask, b, n)
+            scale = 2.0 / max(m * d, 1)
+            ctx.residual_sum = unflatten_steps(residual_sum, mask, b, n).mul(scale).contiguous()
         ctx.mark_non_differentiable(*tokens)
-        return (unflatten_steps(quantized, mask, b, n), commit, *tokens)
+        real_z = z if mask is None else z.masked_fill(~mask.unsqueeze(1), 0.0)
+        quantized = torch.sub(real_z, unflatten_steps(r, mask, b, n))  # the sum of the codes, (B, d, n)
+        return (quantized, commit, *tokens)
 
     @staticmethod
     def backward(ctx, grad_q, grad_commit, *_):
         grad_z = grad_q
         if grad_commit is not None:
-            step = ctx.residual_sum * grad_commit
-            grad_z = step if grad_z is None else grad_z + step
-        return grad_z, None, None, None, None
+            grad_z = (
+                ctx.residual_sum * grad_commit
+                if grad_z is None
+                else torch.addcmul(grad_q, ctx.residual_sum, grad_commit)
+            )
+        return grad_z, None, None, None, None, None
 
 
 def residual_quantize(
@@ -257,6 +292,7 @@ def residual_quantize(
     *,
     update: bool,
     stats: QuantizerStats | None = None,
+    workspace: Workspace | None = None,
 ) -> tuple[Tensor, list[Tensor], Tensor]:
     """Quantize z (B, d, n) with `layers` in turn, in float32 whatever the autocast state.
 
@@ -264,7 +300,9 @@ def residual_quantize(
     """
     stats = stats if stats is not None else QuantizerStats([], [])
     with torch.autocast(device_type=z.device.type, enabled=False):
-        q, commit, *tokens = _ResidualSTE.apply(z.float(), mask, layers, update, stats)
+        q, commit, *tokens = _ResidualSTE.apply(
+            z.float(), mask, layers, update, stats, workspace or Workspace()
+        )
     return q, tokens, commit
 
 
@@ -295,6 +333,7 @@ class ResidualVectorQuantizer(nn.Module):
             for _ in range(num_quantizers)
         )
         self.last_stats = QuantizerStats([], [])
+        self.workspace = Workspace()
 
     @property
     def num_embeddings(self) -> int:
@@ -320,7 +359,9 @@ class ResidualVectorQuantizer(nn.Module):
         mask = check_mask(mask, z.shape[0], z.shape[2])
         active = self.layers[: self.draw_num_active()]
         self.last_stats = QuantizerStats([], [])
-        return residual_quantize(z, mask, list(active), update=self.training, stats=self.last_stats)
+        return residual_quantize(
+            z, mask, list(active), update=self.training, stats=self.last_stats, workspace=self.workspace
+        )
 
     @torch.no_grad()
     def encode(self, z: Tensor, mask: Tensor | None = None, num_layers: int | None = None) -> list[Tensor]:
@@ -328,7 +369,7 @@ class ResidualVectorQuantizer(nn.Module):
         self._check_latent(z, mask)
         mask = check_mask(mask, z.shape[0], z.shape[2])
         layers = list(self.layers[: num_layers or self.num_quantizers])
-        return residual_quantize(z, mask, layers, update=False)[1]
+        return residual_quantize(z, mask, layers, update=False, workspace=self.workspace)[1]
 
     @torch.no_grad()
     def decode(self, tokens: list[Tensor] | Tensor) -> Tensor:

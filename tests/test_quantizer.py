@@ -1,0 +1,123 @@
+"""The EMA codebook and the residual stack: update rule, initialisation, restarts, statistics."""
+
+import torch
+
+from motion_rvq import ResidualVectorQuantizer, VectorQuantizer
+from motion_rvq.model.quantizer import code_perplexity, code_usage, laplace_smoothing
+
+
+def as_steps(x: torch.Tensor) -> torch.Tensor:
+    """(M, d) -> (1, d, M): M vectors as one sequence of latent steps."""
+    return x.t().unsqueeze(0).contiguous()
+
+
+def set_codebook(vq: VectorQuantizer, codes: torch.Tensor) -> None:
+    vq.codebook.copy_(codes)
+    vq.embed_sum.copy_(codes)
+    vq.cluster_size.fill_(1.0)
+    vq.initialized.fill_(True)
+
+
+def test_first_training_batch_initialises_the_codebook_from_its_vectors():
+    vq = VectorQuantizer(dim=4, num_embeddings=8, dead_code_threshold=0.0)
+    x = torch.randn(32, 4)
+    assert not bool(vq.initialized)
+    vq.train()
+    vq(as_steps(x))
+    assert bool(vq.initialized)
+    before = vq.codebook.clone()
+    vq.initialize_from(x)  # the sampled codes are rows of x
+    for code in vq.codebook:
+        assert (x - code).abs().sum(1).min() < 1e-6
+    assert not torch.equal(before, torch.zeros_like(before))
+
+
+def test_ema_update_follows_decay_and_laplace_smoothing():
+    vq = VectorQuantizer(dim=3, num_embeddings=4, decay=0.9, eps=1e-5, dead_code_threshold=0.0)
+    set_codebook(vq, torch.eye(4, 3) * 10)
+    vq.train()
+    x = torch.tensor([[10.0, 0, 0], [9.0, 1, 0], [0, 10.0, 0], [0, 0, 11.0]])
+    size0, sum0 = vq.cluster_size.clone(), vq.embed_sum.clone()
+    q, idx, commit = vq(as_steps(x))
+    assert idx.tolist() == [[0, 0, 1, 2]]
+    counts = torch.tensor([2.0, 1, 1, 0])
+    sums = torch.stack([x[0] + x[1], x[2], x[3], torch.zeros(3)])
+    size = 0.9 * size0 + 0.1 * counts
+    embed_sum = 0.9 * sum0 + 0.1 * sums
+    torch.testing.assert_close(vq.cluster_size, size)
+    torch.testing.assert_close(vq.embed_sum, embed_sum)
+    torch.testing.assert_close(vq.codebook, embed_sum / laplace_smoothing(size, 1e-5)[:, None])
+    # the returned code and the commitment loss use the codebook from before the update
+    torch.testing.assert_close(q[0].t(), torch.eye(4, 3)[[0, 0, 1, 2]] * 10)
+    torch.testing.assert_close(commit, ((x - torch.eye(4, 3)[[0, 0, 1, 2]] * 10) ** 2).mean())
+
+
+def test_codes_whose_ema_count_falls_below_the_threshold_restart_from_current_inputs():
+    vq = VectorQuantizer(dim=2, num_embeddings=4, decay=0.5, dead_code_threshold=0.9)
+    set_codebook(vq, torch.tensor([[0.0, 0], [100, 100], [200, 200], [300, 300]]))
+    vq.train()
+    x = torch.randn(64, 2) * 0.1  # everything lands on code 0
+    _, idx, _ = vq(as_steps(x))
+    assert set(idx.flatten().tolist()) == {0}
+    assert int(vq.num_dead_codes()) == 0  # restarted at once
+    assert int(vq.cluster_size[1:].lt(0.9).sum()) == 0
+    for code in vq.codebook[1:]:
+        assert (x - code).abs().sum(1).min() < 1e-6  # each restarted code is one of the inputs
+
+
+def test_a_collapsed_codebook_recovers_high_usage_within_a_few_steps():
+    torch.manual_seed(0)
+    rvq = ResidualVectorQuantizer(dim=8, num_quantizers=2, num_embeddings=64, quantization_dropout=0.0)
+    rvq.train()
+    data = lambda: torch.randn(8, 8, 64)  # noqa: E731
+    rvq(data())
+    collapsed = torch.full((64, 8), 50.0)
+    collapsed[0] = 0.0
+    for layer in rvq.layers:  # collapse: one code at the data, every other code far away
+        set_codebook(layer, collapsed)
+    rvq.eval()
+    rvq(data())
+    assert [float(u) for u in rvq.last_stats.usage()] == [1 / 64, 1 / 64]
+    rvq.train()
+    for _ in range(3):
+        rvq(data())
+    rvq.eval()
+    rvq(data())
+    usage = [float(u) for u in rvq.last_stats.usage()]
+    assert min(usage) > 0.8, usage
+
+
+def test_eval_forward_changes_no_buffer_even_before_initialisation():
+    rvq = ResidualVectorQuantizer(dim=8, num_quantizers=3, num_embeddings=16)
+    rvq.eval()
+    before = {k: v.clone() for k, v in rvq.state_dict().items()}
+    rvq(torch.randn(2, 8, 10))
+    assert all(torch.equal(before[k], v) for k, v in rvq.state_dict().items())
+
+
+def test_statistics_report_perplexity_usage_and_restarts_per_layer():
+    counts = torch.tensor([5, 5, 0, 0])
+    assert abs(float(code_perplexity(counts)) - 2.0) < 1e-5
+    assert float(code_usage(counts)) == 0.5
+    assert abs(float(code_perplexity(torch.ones(8))) - 8.0) < 1e-4
+    rvq = ResidualVectorQuantizer(dim=4, num_quantizers=3, num_embeddings=8, quantization_dropout=0.0)
+    rvq.train()
+    rvq(torch.randn(2, 4, 16))
+    stats = rvq.last_stats
+    assert len(stats.counts) == 3 and all(int(c.sum()) == 32 for c in stats.counts)
+    assert len(stats.restarted) == 3 and all(0 <= int(r) <= 8 for r in stats.restarted)
+    assert len(stats.perplexity()) == 3 and all(1 <= float(p) <= 8 for p in stats.perplexity())
+
+
+def test_masked_steps_are_zero_in_the_output_and_minus_one_in_the_tokens():
+    rvq = ResidualVectorQuantizer(dim=4, num_quantizers=2, num_embeddings=8, quantization_dropout=0.0)
+    rvq.train()
+    z = torch.randn(2, 4, 6)
+    mask = torch.tensor([[1, 1, 1, 1, 1, 1], [1, 1, 1, 0, 0, 0]], dtype=torch.bool)
+    q, tokens, _ = rvq(z, mask)
+    assert float(q[1, :, 3:].abs().max()) == 0.0
+    assert all(t[1, 3:].tolist() == [-1, -1, -1] and int(t[0].min()) >= 0 for t in tokens)
+    assert all(int(c.sum()) == 9 for c in rvq.last_stats.counts)
+    rvq.eval()  # training moved the codebooks after assigning; decode what eval assigns now
+    q, tokens, _ = rvq(z, mask)
+    torch.testing.assert_close(rvq.decode(tokens), q, rtol=0, atol=1e-5)
