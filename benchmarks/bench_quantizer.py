@@ -1,0 +1,160 @@
+"""Speed of the residual quantizer against vector-quantize-pytorch's ResidualVQ.
+
+Both run in this one process, their timing blocks interleaved round-robin so that drift in the
+machine's speed hits both alike: a training step (forward + backward) and encoding to indices,
+on 512 and 4,096 vectors of dim 256, 6 layers of 512 codes. A 4096x256 @ 256x512 matmul gives
+the machine's GEMM rate, and with it the distance-matmul lower bound of a quantizer step:
+6 x N x 512 x 256 x 2 FLOP.
+
+    python benchmarks/bench_quantizer.py [--threads 2] [--rounds 9] [--json out.json]
+
+Needs the `bench` extra (pip install -e '.[bench]').
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from motion_rvq import ResidualVectorQuantizer
+
+LAYERS, CODES, DIM, STEPS = 6, 512, 256, 16  # vectors arrive as (B, DIM, STEPS) latent sequences
+TARGETS = {"train": (3.0, 0.45), "encode": (2.2, 0.70)}  # at 4,096 vectors: x ResidualVQ, fraction of bound
+
+
+def make_peer():
+    from vector_quantize_pytorch import ResidualVQ
+
+    return ResidualVQ(
+        dim=DIM,
+        codebook_size=CODES,
+        num_quantizers=LAYERS,
+        decay=0.99,
+        commitment_weight=1.0,
+        quantize_dropout=False,
+        kmeans_init=False,
+        rotation_trick=False,
+    )
+
+
+def train_step(module: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+    def run() -> None:
+        inp = x.clone().requires_grad_(True)
+        q, _, commit = module(inp)
+        (q.square().mean() + commit.sum()).backward()
+
+    return run
+
+
+def encode(module: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+    def run() -> None:
+        with torch.inference_mode():
+            module(x)
+
+    return run
+
+
+def time_block(fn: Callable[[], None], repeats: int) -> float:
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - start) / repeats
+
+
+def interleaved_medians(
+    cases: dict[str, Callable[[], None]], rounds: int, block_s: float = 0.12
+) -> dict[str, float]:
+    """Median seconds per call of each case, measured in rotating order over `rounds` rounds."""
+    repeats = {}
+    for name, fn in cases.items():
+        fn()
+        repeats[name] = max(1, int(block_s / max(time_block(fn, 2), 1e-6)))
+    samples: dict[str, list[float]] = {name: [] for name in cases}
+    names = list(cases)
+    for r in range(rounds):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            samples[name].append(time_block(cases[name], repeats[name]))
+    return {name: statistics.median(s) for name, s in samples.items()} | {
+        f"{name}@best": min(s) for name, s in samples.items()
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=9)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[512, 4096])
+    parser.add_argument("--json", help="also write the figures to this JSON file")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+
+    a, b = torch.randn(4096, DIM), torch.randn(DIM, CODES)
+    gemm = lambda: a @ b  # noqa: E731
+    results: dict[str, dict[str, float]] = {}
+    for n in args.sizes:
+        ours = ResidualVectorQuantizer(
+            dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, decay=0.99, quantization_dropout=0.0
+        )
+        peer = make_peer()
+        x = torch.randn(n // STEPS, DIM, STEPS)
+        x_peer = x.transpose(1, 2).contiguous()  # ResidualVQ takes (B, n, d)
+        ours.train()
+        peer.train()
+        for _ in range(3):  # initialise the codebooks from data, warm up the allocator
+            train_step(ours, x)()
+            train_step(peer, x_peer)()
+        row = interleaved_medians(
+            {"ours_train": train_step(ours, x), "peer_train": train_step(peer, x_peer), "gemm": gemm},
+            args.rounds,
+        )
+        ours.eval()
+        peer.eval()
+        row |= {
+            k: v
+            for k, v in interleaved_medians(
+                {"ours_encode": encode(ours, x), "peer_encode": encode(peer, x_peer), "gemm": gemm},
+                args.rounds,
+            ).items()
+            if not k.startswith("gemm")
+        }
+        gflops = 2 * 4096 * DIM * CODES / row["gemm@best"] / 1e9
+        bound = LAYERS * n * CODES * DIM * 2 / (gflops * 1e9)
+        row |= {"gemm_gflops": gflops, "bound": bound}
+        results[str(n)] = row
+
+    print(f"torch {torch.__version__}, {args.threads} threads; medians of {args.rounds} interleaved rounds")
+    print(
+        f"{'vectors':>8} {'case':>7} {'ours ms':>9} {'ResidualVQ ms':>14} {'speed-up':>9} {'of bound':>9} "
+        f"{'bound ms':>9} {'GEMM GFLOP/s':>13}"
+    )
+    verdicts = []
+    for n, row in results.items():
+        for case in ("train", "encode"):
+            ours_s, peer_s = row[f"ours_{case}"], row[f"peer_{case}"]
+            speedup, fraction = peer_s / ours_s, row["bound"] / ours_s
+            row[f"{case}_speedup"], row[f"{case}_of_bound"] = speedup, fraction
+            print(
+                f"{n:>8} {case:>7} {ours_s * 1e3:9.1f} {peer_s * 1e3:14.1f} {speedup:8.2f}x {fraction:9.0%} "
+                f"{row['bound'] * 1e3:9.2f} {row['gemm_gflops']:13.0f}"
+            )
+            if n == "4096":
+                want_x, want_f = TARGETS[case]
+                verdicts.append(
+                    f"{case}: {speedup:.2f}x (target {want_x}x) {'ok' if speedup >= want_x else 'MISS'}, "
+                    f"{fraction:.0%} of bound (target {want_f:.0%}) {'ok' if fraction >= want_f else 'MISS'}"
+                )
+    for v in verdicts:
+        print(v)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"torch": torch.__version__, "threads": args.threads, "results": results}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
