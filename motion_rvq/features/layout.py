@@ -90,5 +90,7 @@ ROOT = SMPL22_LAYOUT.root  # the same 4 dims for every skeleton
 def layout_for_dim(dim: int) -> FeatureLayout:
     """The layout whose feature vector has `dim` dims (263 -> SMPL-22, 251 -> KIT-21)."""
     if dim < 23 or (dim + 1) % 12:
-        raise ValueError(f"feature dim {dim} is not 12 * num_joints - 1 for any skeleton (263 = SMPL-22, 251 = KIT-21)")
+        raise ValueError(
+            f"feature dim {dim} is not 12 * num_joints - 1 for any skeleton (263 = SMPL-22, 251 = KIT-21)"
+        )
     return FeatureLayout((dim + 1) // 12)

@@ -242,11 +242,11 @@ class _ResidualSTE(torch.autograd.Function):
         r = flatten_steps(z, mask, None if mask is not None else workspace.get("residual", (b * n, d), z))
         m = r.shape[0]  # r becomes each layer's residual in turn
         need_grad = ctx.needs_input_grad[0]
-        residual_sum = torch.zeros_like(r) if need_grad else None
+        residual_sum = workspace.get("residual_sum", (m, d), r) if need_grad else None
         codes = workspace.get("codes", (m, d), r)
         commit = z.new_zeros(())
         tokens = []
-        for layer in layers:
+        for i, layer in enumerate(layers):
             if update and not bool(layer.initialized) and m > 0:
                 layer.initialize_from(r)
             idx = layer.nearest(r, workspace.get("scores", (m, layer.num_embeddings), r))
@@ -263,11 +263,16 @@ class _ResidualSTE(torch.autograd.Function):
                 flat = r.view(-1)
                 commit = commit + torch.dot(flat, flat) * (layer.commitment_cost / (m * d))
             if residual_sum is not None:
-                residual_sum.add_(r, alpha=layer.commitment_cost)
+                if i == 0:
+                    torch.mul(r, layer.commitment_cost, out=residual_sum)
+                else:
+                    residual_sum.add_(r, alpha=layer.commitment_cost)
             tokens.append(unflatten_indices(idx, mask, b, n))
         if residual_sum is not None:
+            # kept for backward in z's layout, so the backward is one fused pass
             scale = 2.0 / max(m * d, 1)
-            ctx.residual_sum = unflatten_steps(residual_sum, mask, b, n).mul(scale).contiguous()
+            ctx.residual_sum = torch.mul(unflatten_steps(residual_sum, mask, b, n), scale,
+                                         out=torch.empty_like(z, memory_format=torch.contiguous_format))
         ctx.mark_non_differentiable(*tokens)
         real_z = z if mask is None else z.masked_fill(~mask.unsqueeze(1), 0.0)
         quantized = torch.sub(real_z, unflatten_steps(r, mask, b, n))  # the sum of the codes, (B, d, n)
