@@ -121,3 +121,15 @@ def test_masked_steps_are_zero_in_the_output_and_minus_one_in_the_tokens():
     rvq.eval()  # training moved the codebooks after assigning; decode what eval assigns now
     q, tokens, _ = rvq(z, mask)
     torch.testing.assert_close(rvq.decode(tokens), q, rtol=0, atol=1e-5)
+
+
+def test_row_argmax_matches_max_indices_including_ties():
+    from motion_rvq.model.quantizer import row_argmax
+
+    scores = torch.randn(300, 512)
+    scores[7, 100] = scores[7, 300] = scores[7].max() + 1  # a tie across blocks: the first wins
+    scores[8, 40] = scores[8, 41] = scores[8].max() + 1  # a tie inside one block
+    assert torch.equal(row_argmax(scores), scores.max(1).indices)
+    assert int(row_argmax(scores)[7]) == 100 and int(row_argmax(scores)[8]) == 40
+    odd = torch.randn(50, 37)
+    assert torch.equal(row_argmax(odd), odd.max(1).indices)

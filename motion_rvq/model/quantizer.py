@@ -41,6 +41,21 @@ def sample_vectors(x: Tensor, num: int) -> Tensor:
     return x[torch.randint(x.shape[0], (num,), device=x.device)]
 
 
+def row_argmax(scores: Tensor, block: int = 32) -> Tensor:
+    """Index (M,) of the largest entry of each row of scores (M, K), the first one on ties.
+
+    Same result as `scores.max(1).indices`, faster on CPU: the vectorised `amax` finds each
+    row's best block of `block` columns, and only that block is searched for the index.
+    """
+    m, k = scores.shape
+    if k % block or k < 2 * block:
+        return scores.max(dim=1).indices
+    blocks = scores.view(m, k // block, block)
+    best_block = blocks.amax(dim=2).max(dim=1).indices  # (M,)
+    within = blocks[torch.arange(m, device=scores.device), best_block].max(dim=1).indices
+    return best_block * block + within
+
+
 def code_perplexity(counts: Tensor) -> Tensor:
     """exp(entropy) of the code distribution given by `counts` (K,): 1 (one code) .. K (uniform)."""
     p = counts.double() / counts.sum().clamp_min(1)
@@ -160,7 +175,7 @@ class VectorQuantizer(nn.Module):
         """
         half_sq_norm = self.codebook.pow(2).sum(1).mul_(-0.5)
         scores = torch.addmm(half_sq_norm, x, self.codebook.t(), out=scores)
-        return scores.max(dim=1).indices
+        return row_argmax(scores)
 
     def lookup(self, idx: Tensor) -> Tensor:
         """Codes (M, d) of indices (M,)."""
@@ -271,8 +286,11 @@ class _ResidualSTE(torch.autograd.Function):
         if residual_sum is not None:
             # kept for backward in z's layout, so the backward is one fused pass
             scale = 2.0 / max(m * d, 1)
-            ctx.residual_sum = torch.mul(unflatten_steps(residual_sum, mask, b, n), scale,
-                                         out=torch.empty_like(z, memory_format=torch.contiguous_format))
+            ctx.residual_sum = torch.mul(
+                unflatten_steps(residual_sum, mask, b, n),
+                scale,
+                out=torch.empty_like(z, memory_format=torch.contiguous_format),
+            )
         ctx.mark_non_differentiable(*tokens)
         real_z = z if mask is None else z.masked_fill(~mask.unsqueeze(1), 0.0)
         quantized = torch.sub(real_z, unflatten_steps(r, mask, b, n))  # the sum of the codes, (B, d, n)
