@@ -1,0 +1,20 @@
+# KIT-ML (shared/spec/humanml3d.md): 3,911 motions, 21 joints, 251 dims, 12.5 fps, positions in
+# millimetres. Not shipped: point data.data_dir at your own copy (HumanML3D layout).
+# MoMask's KIT settings (shared/spec/anchors.md): batch 512 of 64-frame windows, 20 epochs,
+# quantization dropout 0.5 (model.quantization_dropout=0.5 and trainer.max_epochs=20 go with it).
+# The text-to-motion loaders keep KIT motions of at least 24 frames (40 for HumanML3D).
+_target_: datamodules.MotionDataModule
+data_dir: ${paths.data_dir}/KIT-ML
+feature_dim: 251
+batch_size: 512
+num_workers: 4
+mode: window
+window_length: 64
+short_windows: drop
+min_length: 24
+max_length: 196
+drop_longer_than: 199
+pad_multiple: ${model.downsampling_ratio}
+seed: ${seed}
+mmap: false
+on_bad_file: error

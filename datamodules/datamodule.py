@@ -1,0 +1,430 @@
+"""MotionDataModule: HumanML3D-layout motions as the contract's batches, for Lightning.
+
+Training draws, each epoch, every kept motion once in a seeded order:
+  mode="window" (default, as MoMask / T2M-GPT train their tokenizers): a random `window_length`-frame
+      crop of each motion; a motion shorter than the window comes whole and padded
+      (`short_windows="pad"`) or is left out of training (`short_windows="drop"`, as MoMask does).
+  mode="motion": whole motions (cropped at random to `max_length`), in length-bucketed batches.
+Validation and test always use whole motions (their first `max_length` frames), in split-file order,
+so that metrics cover every frame and `limit_val_batches` sees a fair sample.
+
+Lengths (frames T of a file): motions with T < `min_length` are left out (counted in the log; normal
+for HumanML3D), as are motions with T > `drop_longer_than`; the literature keeps 40 <= T < 200 and
+crops to 196 frames, hence the defaults min_length=40, drop_longer_than=199, max_length=196.
+
+Every random choice comes from (seed, epoch, index), never from global RNG state: the same seed gives
+the same batches with any number of workers, and a run resumed mid-epoch (state_dict /
+load_state_dict) sees exactly the batches that the interrupted run had not consumed.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lightning.pytorch import LightningDataModule
+from torch.utils.data import DataLoader
+
+from datamodules.collate import MotionCollate
+from datamodules.dataset import (
+    MEAN_FILE,
+    MOTION_DIR,
+    STD_FILE,
+    Features,
+    MotionDataError,
+    MotionDataset,
+    MotionFile,
+    common_dim,
+    format_problems,
+    read_features,
+    read_stats_file,
+    scan_split,
+)
+from datamodules.io import save_npy_atomic
+from datamodules.samplers import EpochRandomSampler, LengthBucketBatchSampler, ResumableDataLoader
+from datamodules.stats import compute_mean_std
+from motion_rvq.features.layout import FeatureLayout, layout_for_dim
+
+log = logging.getLogger(__name__)
+
+MODES = ("window", "motion")
+SHORT_WINDOWS = ("pad", "drop")
+BAD_FILE_POLICIES = ("error", "skip")
+BUCKET_BATCHES = 100  # mode="motion": sort by length within chunks of this many batches
+_ROLES = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
+
+
+class MotionDataWarning(UserWarning):
+    """Bad motion files were left out (on_bad_file="skip")."""
+
+
+@dataclass
+class _RawSplit:
+    """A split's checked files and their (not yet normalised) features."""
+
+    split: str
+    listed: int
+    bad: int
+    files: list[MotionFile]
+    features: Features
+
+
+def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise MotionDataError(f"data.{key}={value!r}: expected one of {', '.join(map(repr, choices))}")
+
+
+def _check_int(key: str, value: Any, minimum: int, optional: bool = False) -> None:
+    if optional and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise MotionDataError(
+            f"data.{key}={value!r}: expected an integer >= {minimum}{' or null' if optional else ''}"
+        )
+
+
+class MotionDataModule(LightningDataModule):
+    """Batches {"motion" (B, N, D) float32 normalised, "mask" (B, N) bool, "length" (B,) long, "name"}.
+
+    N is the batch's longest motion rounded up to a multiple of `pad_multiple` (the model's
+    downsampling ratio); padded frames are exactly zero after normalisation. Mean.npy / Std.npy
+    come from `data_dir`, or are computed from the train split (all its valid files) and written
+    there atomically when missing. `feature_dim`, when given, is checked against the files.
+    `builder` ("demo" | "synthetic") makes `prepare_data` create the directory through
+    `datamodules.builders.build(builder, data_dir, **builder_kwargs)`.
+    See the module docstring for modes, length filters and determinism.
+    """
+
+    def __init__(
+        self,
+        data_dir: str | os.PathLike,
+        batch_size: int = 64,
+        num_workers: int = 0,
+        mode: str = "window",
+        window_length: int = 64,
+        min_length: int = 40,
+        max_length: int = 196,
+        drop_longer_than: int | None = 199,
+        short_windows: str = "pad",
+        pad_multiple: int = 4,
+        seed: int = 0,
+        mmap: bool = False,
+        on_bad_file: str = "error",
+        feature_dim: int | None = None,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "test",
+        builder: str | None = None,
+        builder_kwargs: Mapping[str, Any] | None = None,
+        pin_memory: bool = False,
+    ) -> None:
+        super().__init__()
+        for key, minimum in (("batch_size", 1), ("num_workers", 0), ("window_length", 1), ("min_length", 1),
+                             ("pad_multiple", 1), ("seed", 0)):  # fmt: skip
+            _check_int(key, locals()[key], minimum)
+        _check_int("max_length", max_length, min_length)
+        _check_int("drop_longer_than", drop_longer_than, min_length, optional=True)
+        _check_int("feature_dim", feature_dim, 1, optional=True)
+        _check_choice("mode", mode, MODES)
+        _check_choice("short_windows", short_windows, SHORT_WINDOWS)
+        _check_choice("on_bad_file", on_bad_file, BAD_FILE_POLICIES)
+        for key, name in (("train_split", train_split), ("val_split", val_split), ("test_split", test_split)):
+            if not isinstance(name, str) or not name or "/" in name:
+                raise MotionDataError(
+                    f"data.{key}={name!r}: expected a split name such as 'train' (DATA_DIR/<name>.txt)"
+                )
+        if builder is not None and not isinstance(builder, str):
+            raise MotionDataError(
+                f"data.builder={builder!r}: expected a builder name ('demo', 'synthetic') or null"
+            )
+        self.data_dir = Path(os.path.abspath(Path(data_dir).expanduser()))
+        self.batch_size, self.num_workers, self.mode = int(batch_size), int(num_workers), mode
+        self.window_length, self.min_length, self.max_length = (
+            int(window_length),
+            int(min_length),
+            int(max_length),
+        )
+        self.drop_longer_than = None if drop_longer_than is None else int(drop_longer_than)
+        self.short_windows, self.pad_multiple, self.seed = short_windows, int(pad_multiple), int(seed)
+        self.mmap, self.on_bad_file, self.pin_memory = bool(mmap), on_bad_file, bool(pin_memory)
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.builder, self.builder_kwargs = builder, dict(builder_kwargs or {})
+        self._dim = None if feature_dim is None else int(feature_dim)
+        self._dim_source = "data.feature_dim"
+        self._mean: np.ndarray | None = None
+        self._std: np.ndarray | None = None
+        self._datasets: dict[str, MotionDataset] = {}
+        self._train_loader: ResumableDataLoader | None = None
+        self._resume_state: dict[str, int] | None = None
+
+    # ------------------------------------------------------------------ public properties
+
+    @property
+    def feature_dim(self) -> int:
+        """D, the features per frame (the given `feature_dim`, else known after setup)."""
+        if self._dim is None:
+            raise RuntimeError("feature_dim is known after setup() reads the data (or pass feature_dim=)")
+        return self._dim
+
+    @property
+    def layout(self) -> FeatureLayout:
+        """The named feature slices of D (263: SMPL-22, 251: KIT-21)."""
+        return layout_for_dim(self.feature_dim)
+
+    @property
+    def mean(self) -> torch.Tensor:
+        """(D,) float32 Mean used to normalise (a copy): x = normalised * std + mean."""
+        return torch.from_numpy(self._stats()[0].copy())
+
+    @property
+    def std(self) -> torch.Tensor:
+        """(D,) float32 Std used to normalise (a copy)."""
+        return torch.from_numpy(self._stats()[1].copy())
+
+    def dataset(self, role: str) -> MotionDataset:
+        """The dataset of "train", "val" or "test", set up on first use."""
+        if role not in self.splits:
+            raise ValueError(f"role {role!r}: expected 'train', 'val' or 'test'")
+        if role not in self._datasets:
+            self.setup({"train": "fit", "val": "validate", "test": "test"}[role])
+        return self._datasets[role]
+
+    # ------------------------------------------------------------------ Lightning hooks
+
+    def prepare_data(self) -> None:
+        """Build the directory with `builder` (once per node under Lightning); nothing without one."""
+        if self.builder is None:
+            return
+        try:
+            from datamodules.builders import build
+        except ModuleNotFoundError as e:
+            if e.name != "datamodules.builders":
+                raise
+            raise MotionDataError(
+                f"data.builder={self.builder!r} needs datamodules/builders.py, which is missing"
+            ) from e
+        build(self.builder, self.data_dir, **self.builder_kwargs)
+
+    def setup(self, stage: str | None = None) -> None:
+        """Read, check and normalise the splits that `stage` needs (fit: train + val); once each."""
+        if stage is not None and stage not in _ROLES:
+            raise ValueError(f"stage {stage!r}: expected one of {', '.join(_ROLES)} or None")
+        roles = [r for r in (_ROLES[stage] if stage else ("train", "val", "test")) if r not in self._datasets]
+        if not roles:
+            return
+        self._check_data_dir()
+        skipped: list[tuple[Path, str]] = []
+        raw = self._load_stats(skipped) if self._mean is None else {}
+        for role in roles:
+            split = raw.pop(role, None) or self._read(role, skipped)
+            self._datasets[role] = self._make_dataset(role, split)
+        if skipped:
+            warnings.warn(
+                f"on_bad_file='skip': left out {len(skipped)} bad motion file(s) of {self.data_dir}:\n"
+                f"{format_problems(skipped, self.data_dir, limit=len(skipped))}",
+                MotionDataWarning,
+                stacklevel=2,
+            )
+
+    def train_dataloader(self) -> ResumableDataLoader:
+        dataset = self.dataset("train")
+        bucket = BUCKET_BATCHES * self.batch_size if self.mode == "motion" else None
+        sampler = LengthBucketBatchSampler(
+            EpochRandomSampler(len(dataset), seed=self.seed),
+            self.batch_size,
+            drop_last=False,
+            lengths=dataset.item_lengths,
+            bucket_size=bucket,
+            shuffle=True,
+            seed=self.seed,
+        )
+        loader = ResumableDataLoader(dataset, batch_sampler=sampler, **self._loader_kwargs())
+        if self._resume_state is not None:
+            loader.load_state_dict(self._resume_state)
+            self._resume_state = None
+        self._train_loader = loader
+        return loader
+
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(
+            self.dataset("val"), batch_size=self.batch_size, shuffle=False, **self._loader_kwargs()
+        )
+
+    def test_dataloader(self) -> DataLoader:
+        return DataLoader(
+            self.dataset("test"), batch_size=self.batch_size, shuffle=False, **self._loader_kwargs()
+        )
+
+    def predict_dataloader(self) -> DataLoader:
+        return self.test_dataloader()
+
+    def state_dict(self) -> dict[str, Any]:
+        """{"train_loader": {"epoch", "batches"}}: where the train loader's consumer stands."""
+        if self._train_loader is not None:
+            return {"train_loader": self._train_loader.state_dict()}
+        return {"train_loader": dict(self._resume_state)} if self._resume_state is not None else {}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Resume the train loader after the batches `state_dict` says were consumed."""
+        loader_state = state_dict.get("train_loader")
+        if loader_state is None:
+            return
+        self._resume_state = {"epoch": int(loader_state["epoch"]), "batches": int(loader_state["batches"])}
+        if self._train_loader is not None:
+            self._train_loader.load_state_dict(self._resume_state)
+
+    # ------------------------------------------------------------------ reading the data
+
+    def _stats(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._mean is None or self._std is None:
+            raise RuntimeError("Mean/Std are known after setup() reads the data")
+        return self._mean, self._std
+
+    def _check_data_dir(self) -> None:
+        if self.builder is not None and self.trainer is None and not self.data_dir.is_dir():
+            self.prepare_data()  # standalone use: Lightning would have called it
+        if not self.data_dir.is_dir():
+            hint = f" (data.builder={self.builder!r} creates it in prepare_data())" if self.builder else ""
+            raise MotionDataError(
+                f"data_dir {self.data_dir} does not exist{hint}: expected a HumanML3D-layout directory with "
+                f"{MOTION_DIR}/<name>.npy and train.txt, val.txt, test.txt; set data.data_dir"
+            )
+        if not (self.data_dir / MOTION_DIR).is_dir():
+            raise MotionDataError(
+                f"{self.data_dir / MOTION_DIR} not found: expected the motion files as {MOTION_DIR}/<name>.npy"
+            )
+
+    def _read(self, role: str, skipped: list[tuple[Path, str]]) -> _RawSplit:
+        """Scan, check the feature dim, read and check the data of one split."""
+        scan = scan_split(self.data_dir, self.splits[role])
+        majority = common_dim(scan.files)
+        if self._dim is None:
+            self._dim, self._dim_source = majority, f"the most common dim in {scan.split}.txt"
+        elif (
+            majority is not None
+            and majority != self._dim
+            and 2 * sum(f.dim == majority for f in scan.files) > len(scan.files)
+        ):
+            example = next(f for f in scan.files if f.dim == majority)
+            fix = (
+                "delete them to recompute them from the train split"
+                if self._dim_source.startswith(MEAN_FILE)
+                else "set data.feature_dim (263 HumanML3D, 251 KIT-ML)"
+            )
+            raise MotionDataError(
+                f"the motions of the {scan.split} split have {majority} features (e.g. {example.path}), but "
+                f"{self._dim} are expected (from {self._dim_source}): {fix}, or point data.data_dir at the "
+                f"matching dataset"
+            )
+        problems = scan.problems + [
+            (f.path, f"has feature dim {f.dim}, expected {self._dim} (from {self._dim_source})")
+            for f in scan.files
+            if f.dim != self._dim
+        ]
+        features, files, unreadable = read_features([f for f in scan.files if f.dim == self._dim], self.mmap)
+        problems += unreadable
+        if problems and self.on_bad_file == "error":
+            raise MotionDataError(
+                f"{len(problems)} bad motion file(s) in the {scan.split} split of {self.data_dir}:\n"
+                f"{format_problems(problems, self.data_dir)}\n"
+                f"Fix or remove them, or set data.on_bad_file=skip to leave them out."
+            )
+        skipped.extend(problems)
+        return _RawSplit(scan.split, scan.listed, len(problems), files, features)
+
+    def _load_stats(self, skipped: list[tuple[Path, str]]) -> dict[str, _RawSplit]:
+        """Read Mean/Std, or compute them from the train split and write the missing file(s).
+
+        Returns the train split if it had to be read for that, so that setup does not read it twice.
+        """
+        paths = self.data_dir / MEAN_FILE, self.data_dir / STD_FILE
+        if all(p.is_file() for p in paths):
+            if self._dim is None:
+                self._dim_source = f"{MEAN_FILE}/{STD_FILE}"
+            self._mean = read_stats_file(paths[0], self._dim)
+            self._dim = self._mean.shape[0]
+            self._std = read_stats_file(paths[1], self._dim, positive=True)
+            return {}
+        train = self._read("train", skipped)
+        if not train.files:
+            raise MotionDataError(
+                f"cannot compute {MEAN_FILE}/{STD_FILE}: the {train.split} split of {self.data_dir} has no valid motions"
+            )
+        try:
+            mean, std = compute_mean_std(train.features.raw_motions(), layout_for_dim(train.files[0].dim))
+        except ValueError as e:
+            raise MotionDataError(
+                f"cannot compute {STD_FILE} from the {train.split} split ({e}): put {MEAN_FILE} and {STD_FILE} "
+                f"(shape ({self._dim},)) in {self.data_dir}"
+            ) from e
+        computed = {paths[0]: mean, paths[1]: std}
+        for path, values in computed.items():
+            if path.is_file():  # half a pair (e.g. an interrupted write): keep the file that is there
+                computed[path] = read_stats_file(path, self._dim, positive=path.name == STD_FILE)
+                continue
+            try:
+                save_npy_atomic(path, values)
+            except OSError as e:
+                raise MotionDataError(
+                    f"cannot write {path} ({e}): make {self.data_dir} writable or provide the file"
+                ) from e
+            log.info(
+                "wrote %s, computed from the %d motions of the %s split", path, len(train.files), train.split
+            )
+        self._mean, self._std = computed[paths[0]], computed[paths[1]]
+        return {"train": train}
+
+    def _make_dataset(self, role: str, raw: _RawSplit) -> MotionDataset:
+        """Normalise a split and apply the length filters."""
+        raw.features.normalise_(*self._stats())
+        lengths = np.asarray([f.length for f in raw.files], dtype=np.int64)
+        filters = {f"shorter than min_length={self.min_length}": lengths < self.min_length}
+        if self.drop_longer_than is not None:
+            filters[f"longer than drop_longer_than={self.drop_longer_than}"] = lengths > self.drop_longer_than
+        windows = role == "train" and self.mode == "window"
+        if windows and self.short_windows == "drop":
+            filters[f"shorter than window_length={self.window_length} (short_windows=drop)"] = (
+                lengths < self.window_length
+            )
+        keep = ~np.logical_or.reduce(list(filters.values()))
+        counts = ", ".join(f"{int(dropped.sum())} {why}" for why, dropped in filters.items())
+        if not keep.any():
+            raise MotionDataError(
+                f"the {raw.split} split ({self.data_dir / (raw.split + '.txt')}) has no motions left: {raw.listed} "
+                f"listed, {raw.bad} bad files left out, {counts}. Lower the data.min_length / raise "
+                f"data.drop_longer_than settings, or check the data"
+            )
+        rows = np.flatnonzero(keep)
+        log.info(
+            "%s split: %d of %d listed motions kept (%d bad, %s)",
+            raw.split,
+            len(rows),
+            raw.listed,
+            raw.bad,
+            counts,
+        )
+        return MotionDataset(
+            raw.features,
+            [raw.files[r].name for r in rows],
+            lengths[rows],
+            rows,
+            crop_length=self.window_length if windows else self.max_length,
+            random_crop=role == "train",
+            seed=self.seed,
+        )
+
+    def _loader_kwargs(self) -> dict[str, Any]:
+        return {
+            "collate_fn": MotionCollate(self.pad_multiple),
+            "num_workers": self.num_workers,
+            "persistent_workers": self.num_workers > 0,
+            "pin_memory": self.pin_memory,
+            "generator": torch.Generator().manual_seed(self.seed),  # keeps the DataLoader off the global RNG
+        }
