@@ -1,0 +1,2 @@
+# TensorBoard event files under <run dir>/tensorboard
+name: tensorboard

@@ -1,0 +1,18 @@
+# motion-rvq-train: compose the groups, seed, instantiate, fit, write results.
+defaults:
+  - model: motion_s
+  - data: demo
+  - loss: default
+  - optim: adamw
+  - trainer: default
+  - logger: tensorboard
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - experiment: null
+  - debug: null
+  - _self_
+
+seed: 42
+ckpt_path: null   # a .ckpt to resume from, training in this run's directory
+resume: null      # a run directory to continue in, with its saved config and TensorBoard run

@@ -1,0 +1,142 @@
+"""Training concerns kept out of the model: metrics.json, exact resume of RNG states, media."""
+
+from __future__ import annotations
+
+import math
+import random
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+
+from datamodules.io import save_json_atomic
+
+
+def scalar_metrics(
+    metrics: dict[str, Any], prefixes: tuple[str, ...] = ("train/", "val/", "lr")
+) -> dict[str, float]:
+    """The scalar entries of a Lightning metrics dict, as plain floats, sorted by name."""
+    out = {}
+    for key, value in metrics.items():
+        if not key.startswith(prefixes):
+            continue
+        if isinstance(value, torch.Tensor):
+            if value.numel() != 1:
+                continue
+            value = value.item()
+        if isinstance(value, (int, float)):
+            out[key] = float(value) if math.isfinite(value) else str(value)
+    return dict(sorted(out.items()))
+
+
+def write_metrics(
+    path: str | Path, status: str, step: int, metrics: dict[str, Any], error: str | None = None, **extra: Any
+) -> None:
+    """metrics.json of the contract: status, step, the metrics, and the error when failed."""
+    payload: dict[str, Any] = {"status": status, "step": int(step), **scalar_metrics(metrics), **extra}
+    if error is not None:
+        payload["error"] = error
+    save_json_atomic(path, payload)
+
+
+class MetricsJson(L.Callback):
+    """Writes `metrics.json` (status "running") after every validation; the entry point writes
+    the final "completed" or "failed" record."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.train_metrics: dict[str, Any] = {}
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        self.train_metrics = scalar_metrics(trainer.callback_metrics, ("train/", "lr"))
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking or not trainer.is_global_zero:
+            return
+        write_metrics(self.path, "running", trainer.global_step, self.collect(trainer))
+
+    def collect(self, trainer: L.Trainer) -> dict[str, Any]:
+        return {**self.train_metrics, **scalar_metrics(trainer.callback_metrics, ("val/",))}
+
+
+def rng_states() -> dict[str, Any]:
+    """Every global RNG state, as tensors and primitives (loadable with weights_only=True)."""
+    kind, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 - the global state is what we save
+    version, internal, gauss_py = random.getstate()
+    states: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "gauss": float(gauss),
+        },
+        "python": {"version": version, "internal": list(internal), "gauss": gauss_py},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    return states
+
+
+def set_rng_states(states: dict[str, Any]) -> None:
+    torch.set_rng_state(states["torch"])
+    n = states["numpy"]
+    keys = n["keys"].numpy().astype(np.uint32)
+    np.random.set_state((n["kind"], keys, n["pos"], n["has_gauss"], n["gauss"]))  # noqa: NPY002
+    p = states["python"]
+    random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+
+
+class ExactResume(L.Callback):
+    """Saves the global RNG states in each checkpoint and restores them when training resumes,
+    right before the first resumed step, so a resumed run draws what the uninterrupted run drew
+    (quantization dropout, dead-code restarts)."""
+
+    def __init__(self) -> None:
+        self._pending: dict[str, Any] | None = None
+
+    def on_save_checkpoint(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]
+    ) -> None:
+        checkpoint["rng_states"] = rng_states()
+
+    def on_load_checkpoint(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]
+    ) -> None:
+        self._pending = checkpoint.get("rng_states")
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self._pending is not None:
+            set_rng_states(self._pending)
+            self._pending = None
+
+
+class FinalCheckpoint(L.Callback):
+    """Writes `last.ckpt` at the end of the run's last training batch.
+
+    Saved there, and not after `fit` returns, a checkpoint resumes exactly: Lightning restores
+    loop progress correctly from a train-batch-end save, including on an epoch's last batch.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        steps_done = trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps
+        epochs_done = (
+            trainer.max_epochs is not None
+            and trainer.max_epochs > 0
+            and trainer.current_epoch >= trainer.max_epochs - 1
+            and batch_idx + 1 >= trainer.num_training_batches
+        )
+        if steps_done or epochs_done:
+            trainer.save_checkpoint(self.path, weights_only=False)

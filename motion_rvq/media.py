@@ -1,0 +1,56 @@
+"""TensorBoard media after each validation: per-layer code-usage histograms and skeletons."""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import torch
+
+from motion_rvq.features import recover_joints
+from motion_rvq.metrics import denormalize
+from motion_rvq.render import draw_comparison
+
+
+class ValidationMedia(L.Callback):
+    """Histograms of code usage per layer, and ground truth beside reconstruction for the first
+    `num_motions` validation motions (the same ones every time)."""
+
+    def __init__(self, num_motions: int = 4) -> None:
+        self.num_motions = num_motions
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking or not trainer.is_global_zero or trainer.logger is None:
+            return
+        writer = getattr(trainer.logger, "experiment", None)
+        if writer is None or not hasattr(writer, "add_histogram_raw"):
+            return
+        step = trainer.global_step
+        for tag, counts in getattr(pl_module, "val_histograms", {}).items():
+            counts = counts.double().cpu().numpy()
+            index = np.arange(len(counts), dtype=np.float64)
+            writer.add_histogram_raw(
+                tag,
+                min=0.0,
+                max=float(len(counts) - 1),
+                num=float(counts.sum()),
+                sum=float((index * counts).sum()),
+                sum_squares=float((index**2 * counts).sum()),
+                bucket_limits=(index + 0.5).tolist(),
+                bucket_counts=counts.tolist(),
+                global_step=step,
+            )
+        examples = getattr(pl_module, "val_examples", None)
+        if self.num_motions > 0 and examples:
+            motion, recon, lengths, names = examples
+            mean, std = pl_module.mean.cpu(), pl_module.std.cpu()
+            gt = [
+                recover_joints(denormalize(motion[i, : lengths[i]].float().cpu(), mean, std)).numpy()
+                for i in range(len(lengths))
+            ]
+            rec = [
+                recover_joints(denormalize(recon[i, : lengths[i]].float().cpu(), mean, std)).numpy()
+                for i in range(len(lengths))
+            ]
+            with torch.no_grad():
+                image = draw_comparison(gt, rec, names=names)
+            writer.add_image("val/skeletons", image, step, dataformats="HWC")

@@ -1,0 +1,243 @@
+"""The LightningModule: RVQVAE + compute_rvq_loss, AdamW with warm-up, and the logging.
+
+The model itself (motion_rvq.model) knows nothing of Lightning; everything about training
+lives here and in motion_rvq.callbacks.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from motion_rvq.losses import compute_rvq_loss
+from motion_rvq.metrics import mpjpe_sums, protocol_lengths
+from motion_rvq.model import RVQVAE
+from motion_rvq.model.quantizer import code_perplexity, code_usage
+
+LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
+
+
+class NonFiniteLossError(RuntimeError):
+    """The training loss became NaN or Inf."""
+
+
+def warmup_then(
+    schedule: str,
+    step: int,
+    *,
+    warmup_steps: int,
+    total_steps: int,
+    milestones: list[int],
+    gamma: float,
+    min_lr_ratio: float,
+) -> float:
+    """Learning-rate multiplier at `step`: linear warm-up over `warmup_steps`, then `schedule`.
+
+    constant: 1; cosine: from 1 down to min_lr_ratio at total_steps; step: x gamma at each
+    milestone (steps, as MoMask's 150k / 250k).
+    """
+    if warmup_steps > 0 and step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if schedule == "constant":
+        return 1.0
+    if schedule == "cosine":
+        span = max(total_steps - warmup_steps, 1)
+        progress = min(max(step - warmup_steps, 0) / span, 1.0)
+        return min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+    if schedule == "step":
+        return gamma ** sum(step >= m for m in milestones)
+    raise ValueError(f"optim.schedule={schedule!r}: expected one of constant, cosine, step")
+
+
+class RVQVAEModule(L.LightningModule):
+    """Trains an `RVQVAE` on batches of the contract: motion (B, N, D), mask (B, N), length (B,).
+
+    model, loss, optim: plain dicts (the Hydra groups of the same names), kept as the
+    checkpoint's hyperparameters, so checkpoints hold primitives only. `mean`/`std` (D,) are the
+    data's normalisation statistics, kept as buffers in every checkpoint.
+    """
+
+    def __init__(
+        self,
+        model: dict[str, Any],
+        loss: dict[str, Any] | None = None,
+        optim: dict[str, Any] | None = None,
+        feature_dim: int | None = None,
+        skeleton: str = "smpl22",
+        fps: float = 20.0,
+        mean: Tensor | None = None,
+        std: Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters(ignore=["mean", "std"])
+        self.model = RVQVAE(**model)
+        dim = feature_dim or self.model.input_dim
+        self.loss_weights = {"global_weight": 1.5, "vel_weight": 2.0, "commit_weight": 0.02, **(loss or {})}
+        self.optim_cfg = {
+            "lr": 2e-4,
+            "betas": (0.9, 0.99),
+            "weight_decay": 0.0,
+            "warmup_steps": 0,
+            "schedule": "constant",
+            "milestones": [],
+            "gamma": 0.1,
+            "min_lr_ratio": 0.0,
+            **(optim or {}),
+        }
+        self.register_buffer(
+            "mean", torch.zeros(dim) if mean is None else torch.as_tensor(mean).float().clone()
+        )
+        self.register_buffer("std", torch.ones(dim) if std is None else torch.as_tensor(std).float().clone())
+        self._val: dict[str, Tensor] = {}
+        self.val_histograms: dict[str, Tensor] = {}
+        self.val_examples: tuple | None = None  # (motion, recon, lengths, names) of the first val motions
+        self.num_examples = 4
+        self.last_validated_step: int | None = None
+
+    # ------------------------------------------------------------------ shared
+    def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
+        motion = batch["motion"].transpose(1, 2)  # (B, D, N)
+        mask = batch["mask"] if lengths is None else _mask_from_lengths(lengths, motion.shape[-1])
+        use_mask = None if bool(mask.all()) else mask
+        recon, tokens, commit = self.model(motion, use_mask)
+        total, parts = compute_rvq_loss(recon, motion, commit, use_mask, **self.loss_weights)
+        return recon, tokens, total, parts, mask
+
+    # ------------------------------------------------------------------ training
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
+        _, tokens, total, parts, _ = self._forward(batch)
+        if not torch.isfinite(total):
+            bad = [k for k in LOSS_TERMS if not torch.isfinite(parts[k])]
+            raise NonFiniteLossError(
+                f"training loss is not finite at step {self.global_step}: "
+                + ", ".join(f"{k}={float(parts[k])}" for k in bad)
+                + " (the last good checkpoint is untouched; lower optim.lr or enable gradient clipping)"
+            )
+        logs = {f"train/{k}": parts[k] for k in LOSS_TERMS}
+        logs["train/active_quantizers"] = float(len(tokens))
+        stats = self.model.quantizer.last_stats
+        for i, counts in enumerate(stats.counts):
+            logs[f"train/perplexity_q{i}"] = code_perplexity(counts)
+            logs[f"train/usage_q{i}"] = code_usage(counts)
+        logs["lr"] = (
+            self.optimizers().param_groups[0]["lr"] if self._trainer is not None else self.optim_cfg["lr"]
+        )
+        self.log_dict(logs, on_step=True, on_epoch=False, batch_size=batch["motion"].shape[0])
+        self.log(
+            "loss",
+            parts["loss"],
+            on_step=True,
+            on_epoch=False,
+            prog_bar=True,
+            logger=False,
+            batch_size=batch["motion"].shape[0],
+        )
+        return total
+
+    def configure_optimizers(self):
+        cfg = self.optim_cfg
+        opt = torch.optim.AdamW(
+            self.parameters(), lr=cfg["lr"], betas=tuple(cfg["betas"]), weight_decay=cfg["weight_decay"]
+        )
+        total = self.trainer.max_steps if self.trainer.max_steps and self.trainer.max_steps > 0 else 1
+        kwargs = dict(
+            warmup_steps=int(cfg["warmup_steps"]),
+            total_steps=int(total),
+            milestones=[int(m) for m in cfg["milestones"]],
+            gamma=float(cfg["gamma"]),
+            min_lr_ratio=float(cfg["min_lr_ratio"]),
+        )
+        warmup_then(cfg["schedule"], 0, **kwargs)  # a bad schedule name fails here, before training
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_then(cfg["schedule"], s, **kwargs))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ validation
+    def on_validation_epoch_start(self) -> None:
+        self._val = {}
+
+    def _accumulate(self, key: str, value: Tensor) -> None:
+        value = value.detach().double()
+        self._val[key] = self._val[key] + value if key in self._val else value
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
+        lengths = protocol_lengths(batch["length"], 4)
+        keep = lengths > 0
+        if not bool(keep.any()):
+            return
+        batch = {
+            k: (
+                v[keep]
+                if isinstance(v, Tensor)
+                else [n for n, k_ in zip(v, keep.tolist(), strict=True) if k_]
+            )
+            for k, v in batch.items()
+        }
+        lengths = lengths[keep]
+        recon, _, _, parts, mask = self._forward(batch, lengths)
+        frames = mask.sum()
+        for k in LOSS_TERMS:
+            self._accumulate(f"{k}_sum", parts[k] * frames)
+        self._accumulate("frames", frames)
+        motion = batch["motion"]
+        if batch_idx == 0 and dataloader_idx == 0 and self.num_examples > 0:
+            k = min(self.num_examples, motion.shape[0])
+            self.val_examples = (
+                motion[:k].detach(),
+                recon[:k].transpose(1, 2).detach(),
+                lengths[:k].tolist(),
+                list(batch["name"][:k]),
+            )
+        err, count = mpjpe_sums(recon.transpose(1, 2), motion, lengths, self.mean, self.std)
+        self._accumulate("mpjpe_sum", err)
+        self._accumulate("mpjpe_frames", count)
+        for i, counts in enumerate(self.model.quantizer.last_stats.counts):
+            self._accumulate(f"counts_q{i}", counts)
+        # rate-distortion: decode with the first k layers
+        motion_t = motion.transpose(1, 2)
+        use_mask = None if bool(mask.all()) else mask
+        tokens = self.model.encode_to_tokens(motion_t, use_mask)
+        for k in range(1, self.model.num_quantizers + 1):
+            rec_k = self.model.decode_from_tokens(tokens[:k])[..., : motion_t.shape[-1]]
+            err_k, _ = mpjpe_sums(rec_k.transpose(1, 2), motion, lengths, self.mean, self.std)
+            self._accumulate(f"mpjpe_sum_depth{k}", err_k)
+
+    def on_validation_epoch_end(self) -> None:
+        if not self._val:
+            return
+        totals = {
+            k: self.trainer.strategy.reduce(v, reduce_op="sum") if self.trainer.world_size > 1 else v
+            for k, v in self._val.items()
+        }
+        frames = totals["frames"].clamp_min(1)
+        logs = {f"val/{k}": totals[f"{k}_sum"] / frames for k in LOSS_TERMS}
+        mpjpe_frames = totals["mpjpe_frames"].clamp_min(1)
+        logs["val/mpjpe_mm"] = 1000 * totals["mpjpe_sum"] / mpjpe_frames
+        for k in range(1, self.model.num_quantizers + 1):
+            logs[f"val/mpjpe_mm_depth{k}"] = 1000 * totals[f"mpjpe_sum_depth{k}"] / mpjpe_frames
+        histograms = {}
+        for i in range(self.model.num_quantizers):
+            counts = totals.get(f"counts_q{i}")
+            if counts is None:
+                continue
+            logs[f"val/perplexity_q{i}"] = code_perplexity(counts)
+            logs[f"val/usage_q{i}"] = code_usage(counts)
+            logs[f"val/dead_codes_q{i}"] = (counts == 0).sum().double()
+            histograms[f"val/code_usage_q{i}"] = counts
+        self.log_dict({k: v.float() for k, v in logs.items()}, on_step=False, on_epoch=True, sync_dist=False)
+        self.val_histograms = histograms
+        self.last_validated_step = self.global_step
+
+    # ------------------------------------------------------------------ prediction helpers
+    @torch.no_grad()
+    def reconstruct(self, motion: Tensor, mask: Tensor | None = None) -> Tensor:
+        """Eval-mode reconstruction of normalised motion (B, N, D) -> (B, N, D)."""
+        recon, _, _ = self.model(motion.transpose(1, 2), mask)
+        return recon.transpose(1, 2)
+
+
+def _mask_from_lengths(lengths: Tensor, num_frames: int) -> Tensor:
+    return torch.arange(num_frames, device=lengths.device)[None, :] < lengths[:, None]

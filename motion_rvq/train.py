@@ -1,0 +1,175 @@
+"""`motion-rvq-train` (and `python -m motion_rvq.train`): the Hydra app on conf/train.yaml.
+
+Compose, seed, instantiate, fit, write results. The logic lives in `run_training`, which tests
+call in-process on a composed config.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+import traceback
+import warnings
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+RESUMABLE_OVERRIDES = (
+    "trainer.max_steps",
+    "trainer.max_epochs",
+    "trainer.val_check_interval",
+    "resume",
+    "ckpt_path",
+    "data.num_workers",
+    "callbacks.progress_bar",
+)
+
+
+def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
+    """Train as `cfg` says, in `run_dir`; returns the final metrics (also in metrics.json)."""
+    import lightning as L
+    from hydra.utils import instantiate
+
+    from motion_rvq.callbacks import ExactResume, FinalCheckpoint, MetricsJson, write_metrics
+    from motion_rvq.checkpointing import AtomicCheckpointIO, load_checkpoint
+    from motion_rvq.logging import RunLogger, make_progress_bar
+    from motion_rvq.media import ValidationMedia
+    from motion_rvq.module import RVQVAEModule
+
+    quiet_lightning_tips()
+    run_dir = Path(run_dir)
+    metrics_path = run_dir / "metrics.json"
+    trainer = None
+    metrics_cb = MetricsJson(metrics_path)
+    try:
+        ckpt_path = cfg.get("ckpt_path")
+        if ckpt_path:
+            load_checkpoint(ckpt_path)  # fail early, naming the file, if it cannot be used
+        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        datamodule = instantiate(cfg.data, _convert_="all")
+        datamodule.prepare_data()
+        datamodule.setup("fit")
+        module = RVQVAEModule(
+            model=OmegaConf.to_container(cfg.model, resolve=True),
+            loss=OmegaConf.to_container(cfg.loss, resolve=True),
+            optim=OmegaConf.to_container(cfg.optim, resolve=True),
+            feature_dim=int(datamodule.feature_dim),
+            mean=datamodule.mean,
+            std=datamodule.std,
+        )
+        logger = RunLogger(
+            save_dir=str(run_dir),
+            name=cfg.logger.name,
+            version="",
+            default_hp_metric=False,
+            run_config=OmegaConf.to_container(cfg, resolve=True),
+        )
+        ckpt_cfg = cfg.callbacks.checkpoint
+        checkpoint_cb = L.pytorch.callbacks.ModelCheckpoint(
+            dirpath=str(run_dir / "checkpoints"),
+            filename="best-step{step:06d}",
+            auto_insert_metric_name=False,
+            monitor=ckpt_cfg.monitor,
+            mode="min",
+            save_top_k=1,
+            save_last=True,
+            every_n_train_steps=int(ckpt_cfg.every_n_train_steps),
+            save_on_train_epoch_end=False,
+        )
+        callbacks = [
+            metrics_cb,
+            ExactResume(),
+            checkpoint_cb,
+            FinalCheckpoint(run_dir / "checkpoints" / "last.ckpt"),
+            ValidationMedia(int(cfg.callbacks.num_render_motions)),
+        ]
+        bar = make_progress_bar(cfg.callbacks.progress_bar)
+        if bar is not None:
+            callbacks.append(bar)
+        trainer_kwargs = OmegaConf.to_container(cfg.trainer, resolve=True)
+        trainer = L.Trainer(
+            **trainer_kwargs,
+            logger=logger,
+            callbacks=callbacks,
+            plugins=[AtomicCheckpointIO()],
+            default_root_dir=str(run_dir),
+            enable_progress_bar=bar is not None,
+        )
+        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
+        if trainer.interrupted:
+            raise RuntimeError("training was interrupted")
+        if not _validated_at(trainer, trainer.global_step):
+            trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
+        final = {**metrics_cb.collect(trainer)}
+        write_metrics(metrics_path, "completed", trainer.global_step, final)
+        return {"status": "completed", "step": trainer.global_step, **final}
+    except BaseException as e:
+        step = trainer.global_step if trainer is not None else 0
+        metrics = metrics_cb.collect(trainer) if trainer is not None else {}
+        write_metrics(metrics_path, "failed", step, metrics, error=f"{type(e).__name__}: {e}")
+        raise
+
+
+class _DropTips(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Tip:" not in record.getMessage()
+
+
+def quiet_lightning_tips() -> None:
+    """One console handler (Hydra's), and no advertising: Lightning adds a handler of its own and
+    recommends services at start-up."""
+    for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
+        log = logging.getLogger(name)
+        for handler in list(log.handlers):
+            if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
+                log.removeHandler(handler)
+        log.propagate = True
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+        logging.getLogger(name).addFilter(_DropTips())
+    warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")  # inside Lightning
+
+
+def _validated_at(trainer: Any, step: int) -> bool:
+    return getattr(trainer.lightning_module, "last_validated_step", None) == step
+
+
+def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
+    mpjpe = result.get("val/mpjpe_mm")
+    lines = [
+        f"motion-rvq-train finished in {took / 60:.1f} min at step {result['step']}",
+        f"  val/mpjpe_mm: {mpjpe:.2f}" if isinstance(mpjpe, float) else "  val/mpjpe_mm: n/a",
+        f"  checkpoints:  {run_dir / 'checkpoints'}",
+        f"  tensorboard:  tensorboard --logdir {run_dir / 'tensorboard'}",
+        f"  metrics:      {run_dir / 'metrics.json'}",
+    ]
+    return "\n".join(lines)
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    start = time.perf_counter()
+    try:
+        result = run_training(cfg, run_dir)
+    except Exception as e:
+        (run_dir / "error.log").write_text(traceback.format_exc())
+        print(
+            f"motion-rvq-train failed: {type(e).__name__}: {e}\n  (traceback in {run_dir / 'error.log'})",
+            file=sys.stderr,
+        )
+        sys.exit(1)
+    print(_summary(result, run_dir, time.perf_counter() - start))
+    value = result.get("val/mpjpe_mm")
+    return value if isinstance(value, float) else None
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("HYDRA_FULL_ERROR", "0")
+    main()
