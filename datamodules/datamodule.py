@@ -124,6 +124,7 @@ class MotionDataModule(LightningDataModule):
         builder: str | None = None,
         builder_kwargs: Mapping[str, Any] | None = None,
         pin_memory: bool = False,
+        drop_last: bool = True,
     ) -> None:
         super().__init__()
         for key, minimum in (("batch_size", 1), ("num_workers", 0), ("window_length", 1), ("min_length", 1),
@@ -154,6 +155,7 @@ class MotionDataModule(LightningDataModule):
         self.drop_longer_than = None if drop_longer_than is None else int(drop_longer_than)
         self.short_windows, self.pad_multiple, self.seed = short_windows, int(pad_multiple), int(seed)
         self.mmap, self.on_bad_file, self.pin_memory = bool(mmap), on_bad_file, bool(pin_memory)
+        self.drop_last = bool(drop_last)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.builder, self.builder_kwargs = builder, dict(builder_kwargs or {})
         self._dim = None if feature_dim is None else int(feature_dim)
@@ -239,7 +241,8 @@ class MotionDataModule(LightningDataModule):
         sampler = LengthBucketBatchSampler(
             EpochRandomSampler(len(dataset), seed=self.seed),
             self.batch_size,
-            drop_last=False,
+            # whole batches only (as the published tokenizers train), unless there is not one
+            drop_last=self.drop_last and len(dataset) >= self.batch_size,
             lengths=dataset.item_lengths,
             bucket_size=bucket,
             shuffle=True,

@@ -118,25 +118,30 @@ class ExactResume(L.Callback):
             self._pending = None
 
 
-class FinalCheckpoint(L.Callback):
-    """Writes `last.ckpt` at the end of the run's last training batch.
+class LastCheckpoint(L.Callback):
+    """Writes `last.ckpt` every `every_n_train_steps` steps and at the end of the last batch.
 
-    Saved there, and not after `fit` returns, a checkpoint resumes exactly: Lightning restores
-    loop progress correctly from a train-batch-end save, including on an epoch's last batch.
+    Always at the end of a training batch: from there Lightning resumes loop progress exactly,
+    also on an epoch's last batch (a save after `fit` returns, or on validation end, resumes one
+    batch off). Independent of validation, unlike a monitored ModelCheckpoint, which defers its
+    saves until the monitored metric exists.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, every_n_train_steps: int) -> None:
         self.path = Path(path)
+        self.every = int(every_n_train_steps)
 
     def on_train_batch_end(
         self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
-        steps_done = trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps
+        step = trainer.global_step
+        periodic = self.every > 0 and step % self.every == 0
+        steps_done = trainer.max_steps > 0 and step >= trainer.max_steps
         epochs_done = (
             trainer.max_epochs is not None
             and trainer.max_epochs > 0
             and trainer.current_epoch >= trainer.max_epochs - 1
             and batch_idx + 1 >= trainer.num_training_batches
         )
-        if steps_done or epochs_done:
+        if periodic or steps_done or epochs_done:
             trainer.save_checkpoint(self.path, weights_only=False)

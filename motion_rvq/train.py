@@ -19,6 +19,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+RUN_CONFIG = "config.yaml"
 RESUMABLE_OVERRIDES = (
     "trainer.max_steps",
     "trainer.max_epochs",
@@ -35,7 +36,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     import lightning as L
     from hydra.utils import instantiate
 
-    from motion_rvq.callbacks import ExactResume, FinalCheckpoint, MetricsJson, write_metrics
+    from motion_rvq.callbacks import ExactResume, LastCheckpoint, MetricsJson, write_metrics
     from motion_rvq.checkpointing import AtomicCheckpointIO, load_checkpoint
     from motion_rvq.logging import RunLogger, make_progress_bar
     from motion_rvq.media import ValidationMedia
@@ -77,15 +78,15 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             monitor=ckpt_cfg.monitor,
             mode="min",
             save_top_k=1,
-            save_last=True,
-            every_n_train_steps=int(ckpt_cfg.every_n_train_steps),
+            save_last=False,  # last.ckpt is LastCheckpoint's
+            every_n_train_steps=None,  # defaults: the best is chosen after each validation
             save_on_train_epoch_end=False,
         )
         callbacks = [
             metrics_cb,
             ExactResume(),
             checkpoint_cb,
-            FinalCheckpoint(run_dir / "checkpoints" / "last.ckpt"),
+            LastCheckpoint(run_dir / "checkpoints" / "last.ckpt", int(ckpt_cfg.every_n_train_steps)),
             ValidationMedia(int(cfg.callbacks.num_render_motions)),
         ]
         bar = make_progress_bar(cfg.callbacks.progress_bar)
@@ -150,13 +151,79 @@ def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
     return "\n".join(lines)
 
 
+class ConfigError(ValueError):
+    """A configuration that cannot run, found before training starts."""
+
+
+def _override_keys(overrides: list[str]) -> list[str]:
+    keys = []
+    for item in overrides:
+        key = item.split("=", 1)[0].lstrip("+~")
+        if not key.startswith("hydra."):
+            keys.append(key)
+    return keys
+
+
+def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictConfig:
+    """The saved config of `run_dir`, with the command line's overrides that may change on resume.
+
+    Any other override whose value differs from the saved run's is a conflict: one error lists
+    every such key with both values.
+    """
+    saved_path = run_dir / RUN_CONFIG
+    if not saved_path.is_file():
+        raise ConfigError(
+            f"resume={run_dir}: no {RUN_CONFIG} there (expected the directory of an earlier "
+            "motion-rvq-train run)"
+        )
+    saved = OmegaConf.load(saved_path)
+    conflicts, allowed = [], []
+    for key in _override_keys(overrides):
+        if key in RESUMABLE_OVERRIDES:
+            allowed.append(key)
+            continue
+        new, old = OmegaConf.select(cfg, key, default=None), OmegaConf.select(saved, key, default=None)
+        if OmegaConf.is_config(new):
+            new = OmegaConf.to_container(new, resolve=True)
+        if OmegaConf.is_config(old):
+            old = OmegaConf.to_container(old, resolve=True)
+        if new != old:
+            conflicts.append(f"{key}: saved {old!r}, given {new!r}")
+    if conflicts:
+        raise ConfigError(
+            f"resume={run_dir}: overrides conflict with the saved run's config ({saved_path}); "
+            "remove them or start a new run:\n  " + "\n  ".join(conflicts)
+        )
+    for key in allowed:
+        if key not in ("resume", "ckpt_path"):
+            OmegaConf.update(saved, key, OmegaConf.select(cfg, key), force_add=True)
+    saved.resume = str(run_dir)
+    saved.ckpt_path = str(run_dir / "checkpoints" / "last.ckpt")
+    return saved
+
+
+def save_run_config(cfg: DictConfig, run_dir: Path) -> None:
+    """The run's resolved config, written once (a resumed run keeps the original)."""
+    path = run_dir / RUN_CONFIG
+    if not path.exists():
+        from datamodules.io import save_text_atomic
+
+        save_text_atomic(path, OmegaConf.to_yaml(cfg, resolve=True))
+
+
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
 def main(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
 
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
     start = time.perf_counter()
     try:
+        if cfg.get("resume"):
+            run_dir = Path(cfg.resume)
+            cfg = resume_config(cfg, run_dir, list(hydra_cfg.overrides.task))
+        else:
+            save_run_config(cfg, run_dir)
         result = run_training(cfg, run_dir)
     except Exception as e:
         (run_dir / "error.log").write_text(traceback.format_exc())

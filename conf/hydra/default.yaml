@@ -1,5 +1,6 @@
 run:
-  dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  # a resumed run continues in its own directory
+  dir: ${oc.select:resume,outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
 sweep:
   dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
   subdir: ${hydra.job.num}

@@ -1,0 +1,242 @@
+"""Training throughput of the seed model on CPU, against the FLOP bound of its step.
+
+A real Lightning fit (the project's LightningModule, MotionDataModule in window mode on the
+synthetic data, TensorBoard logging every step, EMA codebook updates) at batch 64 of 64-frame
+windows, timed per part with hooks: data, forward (quantizer separately), backward,
+optimizer, logging. The bound is the step's convolution and distance-matmul FLOPs (forward and
+backward; counted from the layers' real shapes) at the GEMM rate of a 4096x256 @ 256x512
+matmul measured in the same run.
+
+    python benchmarks/bench_train.py [--steps 12] [--batch 64] [--threads 2] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import lightning as L
+import torch
+from torch import nn
+
+from datamodules import MotionDataModule
+from motion_rvq.logging import RunLogger
+from motion_rvq.module import RVQVAEModule
+
+SEED_MODEL = dict(input_dim=263, output_dim=263)
+
+
+def conv_flops(model: nn.Module, batch: torch.Tensor) -> tuple[float, float]:
+    """(forward, backward) FLOPs of every Conv1d / ConvTranspose1d for one batch (B, D, N).
+
+    Forward: 2 x MACs. Backward: the weight gradient (same MACs) and the input gradient (same
+    MACs) except for the first layer, whose input (the data) needs none.
+    """
+    macs: list[tuple[str, float]] = []
+
+    def hook(name: str):
+        def record(module: nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+            k = module.kernel_size[0]
+            if isinstance(module, nn.ConvTranspose1d):  # each input step scatters into k outputs
+                count = inputs[0].shape[0] * inputs[0].shape[2] * module.in_channels * module.out_channels * k
+            else:
+                count = output.shape[0] * output.shape[2] * module.in_channels * module.out_channels * k
+            macs.append((name, float(count)))
+
+        return record
+
+    handles = [
+        m.register_forward_hook(hook(n))
+        for n, m in model.named_modules()
+        if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d))
+    ]
+    with torch.no_grad():
+        model.eval()
+        model(batch)
+        model.train()
+    for h in handles:
+        h.remove()
+    forward = 2 * sum(c for _, c in macs)
+    backward = 2 * forward - 2 * macs[0][1]
+    return forward, backward
+
+
+def gemm_rate(repeats: int = 20) -> float:
+    a, b = torch.randn(4096, 256), torch.randn(256, 512)
+    a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * 4096 * 256 * 512 / best
+
+
+class PartTimer(L.Callback):
+    """Wall time of each part of each training step, from Lightning's hooks and module hooks."""
+
+    def __init__(self, skip: int) -> None:
+        self.skip = skip
+        self.parts: dict[str, list[float]] = {
+            k: [] for k in ("data", "forward", "quantizer", "backward", "optimizer", "logging", "step")
+        }
+        self._t: dict[str, float] = {}
+        self._quantizer = 0.0
+
+    def attach(self, module: RVQVAEModule) -> None:
+        quantizer = module.model.quantizer
+
+        def pre(*_):
+            self._t["q0"] = time.perf_counter()
+
+        def post(*_):
+            self._quantizer += time.perf_counter() - self._t["q0"]
+
+        quantizer.register_forward_pre_hook(pre)
+        quantizer.register_forward_hook(post)
+        original = module.log_dict
+
+        def timed_log_dict(*args, **kwargs):
+            start = time.perf_counter()
+            out = original(*args, **kwargs)
+            self._t["log_in_step"] = self._t.get("log_in_step", 0.0) + time.perf_counter() - start
+            return out
+
+        module.log_dict = timed_log_dict
+
+    def attach_logger(self, logger: RunLogger) -> None:
+        original = logger.log_metrics
+
+        def timed_log_metrics(*args, **kwargs):
+            start = time.perf_counter()
+            out = original(*args, **kwargs)
+            self._t["log_write"] = self._t.get("log_write", 0.0) + time.perf_counter() - start
+            return out
+
+        logger.log_metrics = timed_log_metrics
+
+    def _keep(self, trainer: L.Trainer) -> bool:
+        return trainer.global_step > self.skip
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        now = time.perf_counter()
+        if "end" in self._t and self._keep(trainer):
+            self.parts["data"].append(now - self._t["end"])
+        self._t.update(start=now, log_in_step=0.0, log_write=0.0)
+        self._quantizer = 0.0
+
+    def on_before_backward(self, trainer, pl_module, loss):
+        self._t["fwd_end"] = time.perf_counter()
+
+    def on_after_backward(self, trainer, pl_module):
+        self._t["bwd_end"] = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        now = time.perf_counter()
+        if self._keep(trainer):
+            t = self._t
+            self.parts["forward"].append(t["fwd_end"] - t["start"] - self._quantizer - t["log_in_step"])
+            self.parts["quantizer"].append(self._quantizer)
+            self.parts["backward"].append(t["bwd_end"] - t["fwd_end"])
+            self.parts["optimizer"].append(now - t["bwd_end"] - t["log_write"])
+            self.parts["logging"].append(t["log_in_step"] + t["log_write"])
+            self.parts["step"].append(now - t["start"])
+        self._t["end"] = now
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=12)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--frames", type=int, default=64)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    L.seed_everything(0, verbose=False)
+    work = Path(tempfile.mkdtemp(prefix="bench_train_"))
+
+    dm = MotionDataModule(
+        data_dir=work / "synthetic",
+        builder="synthetic",
+        builder_kwargs={"num_motions": 256},
+        batch_size=args.batch,
+        window_length=args.frames,
+        mode="window",
+        short_windows="drop",
+        min_length=args.frames,
+        seed=0,
+    )
+    dm.prepare_data()
+    dm.setup("fit")
+    module = RVQVAEModule(
+        model={**SEED_MODEL, "quantization_dropout": 0.0}, feature_dim=263, mean=dm.mean, std=dm.std
+    )
+    fwd_conv, bwd_conv = conv_flops(module.model, torch.randn(args.batch, 263, args.frames))
+    vectors = args.batch * args.frames // module.model.downsampling_ratio
+    q = module.model.quantizer
+    distance = q.num_quantizers * vectors * q.num_embeddings * q.layers[0].dim * 2
+    step_flops = fwd_conv + bwd_conv + distance
+
+    timer = PartTimer(skip=args.warmup)
+    timer.attach(module)
+    logger = RunLogger(save_dir=str(work), name="tensorboard", version="", default_hp_metric=False)
+    timer.attach_logger(logger)
+    trainer = L.Trainer(
+        max_steps=args.warmup + args.steps,
+        logger=logger,
+        callbacks=[timer],
+        log_every_n_steps=1,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        deterministic=True,
+        accelerator="cpu",
+    )
+    trainer.fit(module, datamodule=dm)
+    rate = gemm_rate()
+
+    med = {k: statistics.median(v) for k, v in timer.parts.items() if v}
+    whole = med["data"] + med["step"]
+    bound = step_flops / rate
+    frames = args.batch * args.frames
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, batch {args.batch} x {args.frames} frames, "
+        f"medians of {args.steps} steps after {args.warmup} warm-up"
+    )
+    print(
+        f"GEMM rate {rate / 1e9:.0f} GFLOP/s; step FLOPs {step_flops / 1e9:.1f} G (conv fwd {fwd_conv / 1e9:.1f}, "
+        f"conv bwd {bwd_conv / 1e9:.1f}, distances {distance / 1e9:.2f}) -> bound {bound * 1e3:.0f} ms"
+    )
+    for part in ("data", "forward", "quantizer", "backward", "optimizer", "logging"):
+        print(f"  {part:<10} {med[part] * 1e3:8.1f} ms  {med[part] / whole:6.1%}")
+    print(
+        f"  {'whole step':<10} {whole * 1e3:8.1f} ms -> {frames / whole:,.0f} frames/s, {bound / whole:.0%} of bound "
+        f"(target 70%)"
+    )
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "gemm_gflops": rate / 1e9,
+                    "step_gflops": step_flops / 1e9,
+                    "bound_s": bound,
+                    "parts_s": med,
+                    "whole_s": whole,
+                    "frames_per_s": frames / whole,
+                    "of_bound": bound / whole,
+                },
+                indent=2,
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,262 @@
+"""Real tiny trainings through the training command on data=synthetic, in subprocesses."""
+
+from __future__ import annotations
+
+import glob
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+TINY = [
+    "data=synthetic",
+    "model.latent_dim=32",
+    "model.hidden_dim=64",
+    "model.num_embeddings=32",
+    "data.batch_size=16",
+    "callbacks.progress_bar=none",
+    "callbacks.num_render_motions=1",
+]
+
+
+def train(
+    run_dir: Path, *overrides: str, steps: int = 12, check: bool = True, data_dir: Path | None = None
+) -> subprocess.CompletedProcess:
+    cmd = [
+        sys.executable,
+        "-m",
+        "motion_rvq.train",
+        *TINY,
+        f"trainer.max_steps={steps}",
+        f"hydra.run.dir={run_dir}",
+        *overrides,
+    ]
+    env = None
+    if data_dir is not None:
+        import os
+
+        env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"training failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def state(run_dir: Path, name: str = "last.ckpt") -> dict:
+    return torch.load(run_dir / "checkpoints" / name, map_location="cpu", weights_only=True)
+
+
+def metrics(run_dir: Path) -> dict:
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def scalar_tags(run_dir: Path) -> tuple[set[str], set[str], set[str], set[str]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars, images, histograms, plugins = set(), set(), set(), set()
+    for path in glob.glob(str(run_dir / "tensorboard" / "events.out.tfevents.*")):
+        acc = EventAccumulator(path, size_guidance={"images": 0, "histograms": 0})
+        acc.Reload()
+        tags = acc.Tags()
+        scalars |= set(tags["scalars"])
+        images |= set(tags["images"])
+        histograms |= set(tags["histograms"])
+        try:
+            plugins |= set(acc.PluginTagToContent("hparams"))
+        except KeyError:  # no hparams in this event file
+            pass
+    return scalars, images, histograms, plugins
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("data")
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory, data_dir) -> tuple[Path, subprocess.CompletedProcess]:
+    run = tmp_path_factory.mktemp("smoke") / "run"
+    proc = train(
+        run,
+        "trainer.val_check_interval=6",
+        "callbacks.checkpoint.every_n_train_steps=6",
+        steps=12,
+        data_dir=data_dir,
+    )
+    return run, proc
+
+
+def test_a_smoke_training_writes_checkpoints_tensorboard_and_metrics(smoke):
+    run, proc = smoke
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    assert glob.glob(str(run / "checkpoints" / "best-step*.ckpt"))
+    m = metrics(run)
+    assert m["status"] == "completed" and m["step"] == 12
+    for key in ("val/mpjpe_mm", "val/rec", "val/perplexity_q0", "val/usage_q5", "train/loss"):
+        assert isinstance(m[key], float), key
+    assert 0 <= m["val/usage_q0"] <= 1
+    assert (run / "config.yaml").is_file() and (run / ".hydra" / "config.yaml").is_file()
+    out = proc.stdout
+    assert "val/mpjpe_mm" in out and str(run / "checkpoints") in out and str(run / "tensorboard") in out
+
+
+def test_tensorboard_has_every_fixed_tag_histograms_image_and_hparams(smoke):
+    run, _ = smoke
+    scalars, images, histograms, hparams = scalar_tags(run)
+    need = {
+        "train/loss",
+        "train/rec",
+        "train/global",
+        "train/vel",
+        "train/commit",
+        "train/active_quantizers",
+        "lr",
+        "val/loss",
+        "val/rec",
+        "val/global",
+        "val/vel",
+        "val/commit",
+        "val/mpjpe_mm",
+    }
+    need |= {f"train/perplexity_q{i}" for i in range(6)} | {f"train/usage_q{i}" for i in range(6)}
+    need |= {f"val/{k}_q{i}" for k in ("perplexity", "usage", "dead_codes") for i in range(6)}
+    need |= {f"val/mpjpe_mm_depth{k}" for k in range(1, 7)}
+    assert not need - scalars, sorted(need - scalars)
+    assert {f"val/code_usage_q{i}" for i in range(6)} <= histograms
+    assert "val/skeletons" in images
+    assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= hparams  # the HPARAMS tab has this run
+
+
+def test_every_checkpoint_loads_with_weights_only(smoke):
+    run, _ = smoke
+    paths = list((run / "checkpoints").glob("*.ckpt"))
+    assert len(paths) >= 2
+    for path in paths:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        assert {"state_dict", "optimizer_states", "rng_states", "hyper_parameters"} <= set(ckpt)
+        assert "mean" in ckpt["state_dict"] and "std" in ckpt["state_dict"]
+
+
+def assert_same_run(a: Path, b: Path) -> None:
+    sa, sb = state(a), state(b)
+    assert sa["global_step"] == sb["global_step"]
+    assert set(sa["state_dict"]) == set(sb["state_dict"])
+    for key, value in sa["state_dict"].items():
+        assert torch.equal(value, sb["state_dict"][key]), key
+    for ga, gb in zip(
+        sa["optimizer_states"][0]["state"].values(), sb["optimizer_states"][0]["state"].values(), strict=True
+    ):
+        assert all(torch.equal(ga[k], gb[k]) for k in ga)
+    ma, mb = metrics(a), metrics(b)
+    assert {k: v for k, v in ma.items() if k.startswith(("train/", "val/"))} == {
+        k: v for k, v in mb.items() if k.startswith(("train/", "val/"))
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("first_steps", [16, 10])  # the end of an epoch (4 batches each) and mid-epoch
+def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(tmp_path, data_dir, first_steps):
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    train(straight, steps=24, data_dir=data_dir)
+    train(resumed, steps=first_steps, data_dir=data_dir)
+    train(resumed, f"ckpt_path={resumed / 'checkpoints' / 'last.ckpt'}", steps=24, data_dir=data_dir)
+    assert_same_run(straight, resumed)
+
+
+@pytest.mark.slow
+def test_resume_continues_in_the_run_dir_with_its_saved_config(tmp_path, data_dir):
+    run = tmp_path / "run"
+    train(run, "seed=3", steps=8, data_dir=data_dir)
+    events_before = len(glob.glob(str(run / "tensorboard" / "events.*")))
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motion_rvq.train",
+            f"resume={run}",
+            "trainer.max_steps=12",
+            "callbacks.progress_bar=none",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**__import__("os").environ, "MOTION_RVQ_DATA_DIR": str(data_dir)},
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert metrics(run)["step"] == 12 and state(run)["global_step"] == 12
+    assert (
+        state(run)["hyper_parameters"]["model"]["num_embeddings"] == 32
+    )  # the saved config, not the default
+    assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
+
+
+def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, data_dir):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("model:\n  num_embeddings: 32\n  decay: 0.99\nseed: 1\n")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "motion_rvq.train",
+            f"resume={run}",
+            "model.num_embeddings=64",
+            "model.decay=0.9",
+            "seed=1",
+            "trainer.max_steps=99",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**__import__("os").environ, "MOTION_RVQ_DATA_DIR": str(data_dir)},
+    )
+    assert proc.returncode != 0
+    assert "model.num_embeddings: saved 32, given 64" in proc.stderr
+    assert "model.decay: saved 0.99, given 0.9" in proc.stderr
+    assert "seed" not in proc.stderr.split("conflict", 1)[1]  # same value: no conflict
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_the_same_seed_gives_the_same_metrics_and_another_seed_does_not(tmp_path, data_dir, smoke):
+    run, _ = smoke
+    again, other = tmp_path / "again", tmp_path / "other"
+    train(
+        again,
+        "trainer.val_check_interval=6",
+        "callbacks.checkpoint.every_n_train_steps=6",
+        steps=12,
+        data_dir=data_dir,
+    )
+    train(
+        other,
+        "trainer.val_check_interval=6",
+        "callbacks.checkpoint.every_n_train_steps=6",
+        "seed=43",
+        steps=12,
+        data_dir=data_dir,
+    )
+    assert metrics(again) == metrics(run)
+    assert metrics(other)["val/mpjpe_mm"] != metrics(run)["val/mpjpe_mm"]
+
+
+def test_a_non_finite_loss_stops_training_naming_the_step_and_term(tmp_path, data_dir):
+    run = tmp_path / "nan"
+    proc = train(
+        run,
+        "optim.lr=1e30",
+        "optim.warmup_steps=0",
+        "callbacks.checkpoint.every_n_train_steps=1",
+        steps=30,
+        check=False,
+        data_dir=data_dir,
+    )
+    assert proc.returncode != 0
+    assert "not finite at step" in proc.stderr and "Traceback" not in proc.stderr.strip().splitlines()[-2]
+    m = metrics(run)
+    assert m["status"] == "failed" and "not finite at step" in m["error"]
+    ckpt = state(run)  # the last good checkpoint loads
+    assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
