@@ -17,8 +17,13 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: unreadable, partial, or from another configuration."""
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
-    """`torch.load(path, weights_only=True)`, with an error naming the file when it fails."""
+def load_checkpoint(
+    path: str | os.PathLike, map_location: Any = "cpu", *, lightning: bool = True
+) -> dict[str, Any]:
+    """`torch.load(path, weights_only=True)`, with an error naming the file when it fails.
+
+    lightning: also require a Lightning checkpoint (a dict with a 'state_dict').
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(
@@ -37,7 +42,7 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[
             f"checkpoint {path} cannot be read: {reason} (truncated, corrupted or not a "
             "motion-rvq checkpoint)"
         ) from None
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+    if lightning and (not isinstance(checkpoint, dict) or "state_dict" not in checkpoint):
         raise CheckpointError(f"checkpoint {path} has no 'state_dict': not a Lightning checkpoint")
     return checkpoint
 
@@ -57,4 +62,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def load_checkpoint(
         self, path: _PATH, map_location: Any = None, weights_only: bool | None = None
     ) -> dict[str, Any]:
-        return load_checkpoint(path, map_location=map_location if map_location is not None else "cpu")
+        # Lightning also loads its own files through here (e.g. ddp_spawn's weights hand-over)
+        return load_checkpoint(
+            path, map_location=map_location if map_location is not None else "cpu", lightning=False
+        )

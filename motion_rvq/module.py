@@ -227,7 +227,8 @@ class RVQVAEModule(L.LightningModule):
             logs[f"val/usage_q{i}"] = code_usage(counts)
             logs[f"val/dead_codes_q{i}"] = (counts == 0).sum().double()
             histograms[f"val/code_usage_q{i}"] = counts
-        self.log_dict({k: v.float() for k, v in logs.items()}, on_step=False, on_epoch=True, sync_dist=False)
+        # already summed over ranks above: the sync only averages equal values (and keeps Lightning quiet)
+        self.log_dict({k: v.float() for k, v in logs.items()}, on_step=False, on_epoch=True, sync_dist=True)
         self.val_histograms = histograms
         self.last_validated_step = self.global_step
 
