@@ -98,7 +98,9 @@ class MotionDataModule(LightningDataModule):
     come from `data_dir`, or are computed from the train split (all its valid files) and written
     there atomically when missing. `feature_dim`, when given, is checked against the files.
     `builder` ("demo" | "synthetic") makes `prepare_data` create the directory through
-    `datamodules.builders.build(builder, data_dir, **builder_kwargs)`.
+    `datamodules.builders.build(builder, data_dir, **builder_kwargs)`. `drop_last` (default:
+    True for windows, False for whole motions, so the bucketed epoch holds every motion) drops
+    the last partial training batch.
     See the module docstring for modes, length filters and determinism.
     """
 
@@ -124,7 +126,7 @@ class MotionDataModule(LightningDataModule):
         builder: str | None = None,
         builder_kwargs: Mapping[str, Any] | None = None,
         pin_memory: bool = False,
-        drop_last: bool = True,
+        drop_last: bool | None = None,
     ) -> None:
         super().__init__()
         for key, minimum in (("batch_size", 1), ("num_workers", 0), ("window_length", 1), ("min_length", 1),
@@ -155,7 +157,8 @@ class MotionDataModule(LightningDataModule):
         self.drop_longer_than = None if drop_longer_than is None else int(drop_longer_than)
         self.short_windows, self.pad_multiple, self.seed = short_windows, int(pad_multiple), int(seed)
         self.mmap, self.on_bad_file, self.pin_memory = bool(mmap), on_bad_file, bool(pin_memory)
-        self.drop_last = bool(drop_last)
+        # windows: whole batches only, as the published tokenizers train; whole motions: every one
+        self.drop_last = (mode == "window") if drop_last is None else bool(drop_last)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.builder, self.builder_kwargs = builder, dict(builder_kwargs or {})
         self._dim = None if feature_dim is None else int(feature_dim)
@@ -241,8 +244,7 @@ class MotionDataModule(LightningDataModule):
         sampler = LengthBucketBatchSampler(
             EpochRandomSampler(len(dataset), seed=self.seed),
             self.batch_size,
-            # whole batches only (as the published tokenizers train), unless there is not one
-            drop_last=self.drop_last and len(dataset) >= self.batch_size,
+            drop_last=self.drop_last and len(dataset) >= self.batch_size,  # never an empty epoch
             lengths=dataset.item_lengths,
             bucket_size=bucket,
             shuffle=True,

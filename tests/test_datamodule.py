@@ -555,3 +555,28 @@ def test_prepare_data_calls_the_builder_with_its_kwargs(tmp_path, monkeypatch):
 def test_importing_datamodules_stays_light():
     code = "import sys, datamodules; assert 'lightning' not in sys.modules and 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=REPO)
+
+
+def test_window_training_drops_the_partial_batch_and_whole_motions_keep_every_one(tmp_path):
+    import numpy as np
+
+    from datamodules import MotionDataModule
+
+    root = tmp_path / "d"
+    (root / "new_joint_vecs").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    names = [f"m{i:02d}" for i in range(10)]
+    for name in names:
+        np.save(
+            root / "new_joint_vecs" / f"{name}.npy",
+            rng.normal(size=(int(rng.integers(40, 90)), 263)).astype(np.float32),
+        )
+    for split in ("train", "val", "test"):
+        (root / f"{split}.txt").write_text("\n".join(names) + "\n")
+    sizes = {}
+    for mode in ("window", "motion"):
+        dm = MotionDataModule(data_dir=root, batch_size=4, mode=mode)
+        dm.setup("fit")
+        sizes[mode] = [len(b["name"]) for b in dm.train_dataloader()]
+    assert sizes["window"] == [4, 4]
+    assert sorted(sizes["motion"]) == [2, 4, 4]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,24 +23,17 @@ TINY = [
 ]
 
 
+def cli(*args: str, data_dir: Path | None = None) -> subprocess.CompletedProcess:
+    """`python -m motion_rvq.train ARGS`, with the data cache in `data_dir` when given."""
+    env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)} if data_dir is not None else None
+    cmd = [sys.executable, "-m", "motion_rvq.train", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+
+
 def train(
     run_dir: Path, *overrides: str, steps: int = 12, check: bool = True, data_dir: Path | None = None
 ) -> subprocess.CompletedProcess:
-    cmd = [
-        sys.executable,
-        "-m",
-        "motion_rvq.train",
-        *TINY,
-        f"trainer.max_steps={steps}",
-        f"hydra.run.dir={run_dir}",
-        *overrides,
-    ]
-    env = None
-    if data_dir is not None:
-        import os
-
-        env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)}
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    proc = cli(*TINY, f"trainer.max_steps={steps}", f"hydra.run.dir={run_dir}", *overrides, data_dir=data_dir)
     if check and proc.returncode != 0:
         raise AssertionError(f"training failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
@@ -171,25 +165,11 @@ def test_resume_continues_in_the_run_dir_with_its_saved_config(tmp_path, data_di
     run = tmp_path / "run"
     train(run, "seed=3", steps=8, data_dir=data_dir)
     events_before = len(glob.glob(str(run / "tensorboard" / "events.*")))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "motion_rvq.train",
-            f"resume={run}",
-            "trainer.max_steps=12",
-            "callbacks.progress_bar=none",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**__import__("os").environ, "MOTION_RVQ_DATA_DIR": str(data_dir)},
-    )
+    proc = cli(f"resume={run}", "trainer.max_steps=12", "callbacks.progress_bar=none", data_dir=data_dir)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert metrics(run)["step"] == 12 and state(run)["global_step"] == 12
-    assert (
-        state(run)["hyper_parameters"]["model"]["num_embeddings"] == 32
-    )  # the saved config, not the default
+    saved_model = state(run)["hyper_parameters"]["model"]
+    assert saved_model["num_embeddings"] == 32  # the saved config, not the default
     assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
 
 
@@ -197,21 +177,13 @@ def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, data_dir):
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.yaml").write_text("model:\n  num_embeddings: 32\n  decay: 0.99\nseed: 1\n")
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "motion_rvq.train",
-            f"resume={run}",
-            "model.num_embeddings=64",
-            "model.decay=0.9",
-            "seed=1",
-            "trainer.max_steps=99",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**__import__("os").environ, "MOTION_RVQ_DATA_DIR": str(data_dir)},
+    proc = cli(
+        f"resume={run}",
+        "model.num_embeddings=64",
+        "model.decay=0.9",
+        "seed=1",
+        "trainer.max_steps=99",
+        data_dir=data_dir,
     )
     assert proc.returncode != 0
     assert "model.num_embeddings: saved 32, given 64" in proc.stderr
