@@ -6,6 +6,7 @@ call in-process on a composed config.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -155,6 +156,10 @@ class ConfigError(ValueError):
     """A configuration that cannot run, found before training starts."""
 
 
+class RunDirConflict(ConfigError):
+    """The run directory holds a run of another config: nothing there may be touched."""
+
+
 def _override_keys(overrides: list[str]) -> list[str]:
     keys = []
     for item in overrides:
@@ -162,6 +167,24 @@ def _override_keys(overrides: list[str]) -> list[str]:
         if not key.startswith("hydra."):
             keys.append(key)
     return keys
+
+
+def _plain(value: Any) -> Any:
+    return OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+
+
+def config_conflicts(cfg: DictConfig, saved: DictConfig, overrides: list[str]) -> list[str]:
+    """'key: saved X, given Y' for each override (other than the resumable ones) whose value
+    differs between `cfg` and the `saved` config."""
+    conflicts = []
+    for key in _override_keys(overrides):
+        if key in RESUMABLE_OVERRIDES:
+            continue
+        new = _plain(OmegaConf.select(cfg, key, default=None))
+        old = _plain(OmegaConf.select(saved, key, default=None))
+        if new != old:
+            conflicts.append(f"{key}: saved {old!r}, given {new!r}")
+    return conflicts
 
 
 def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictConfig:
@@ -177,29 +200,42 @@ def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictC
             "motion-rvq-train run)"
         )
     saved = OmegaConf.load(saved_path)
-    conflicts, allowed = [], []
-    for key in _override_keys(overrides):
-        if key in RESUMABLE_OVERRIDES:
-            allowed.append(key)
-            continue
-        new, old = OmegaConf.select(cfg, key, default=None), OmegaConf.select(saved, key, default=None)
-        if OmegaConf.is_config(new):
-            new = OmegaConf.to_container(new, resolve=True)
-        if OmegaConf.is_config(old):
-            old = OmegaConf.to_container(old, resolve=True)
-        if new != old:
-            conflicts.append(f"{key}: saved {old!r}, given {new!r}")
+    conflicts = config_conflicts(cfg, saved, overrides)
     if conflicts:
         raise ConfigError(
             f"resume={run_dir}: overrides conflict with the saved run's config ({saved_path}); "
             "remove them or start a new run:\n  " + "\n  ".join(conflicts)
         )
-    for key in allowed:
-        if key not in ("resume", "ckpt_path"):
+    for key in _override_keys(overrides):
+        if key in RESUMABLE_OVERRIDES and key not in ("resume", "ckpt_path"):
             OmegaConf.update(saved, key, OmegaConf.select(cfg, key), force_add=True)
     saved.resume = str(run_dir)
     saved.ckpt_path = str(run_dir / "checkpoints" / "last.ckpt")
     return saved
+
+
+def sweep_job_state(cfg: DictConfig, job_dir: Path, overrides: list[str]) -> str:
+    """What a sweep job finds in its directory when the sweep is run again: "new", "completed"
+    (skip it) or "unfinished" (resume from its last.ckpt). A directory that holds a run of
+    another config is an error, never overwritten."""
+    saved_path = job_dir / RUN_CONFIG
+    if not saved_path.is_file():
+        return "new"
+    conflicts = config_conflicts(cfg, OmegaConf.load(saved_path), overrides)
+    if conflicts:
+        raise RunDirConflict(
+            f"{job_dir} already holds a run of another config (a different sweep in the same "
+            "hydra.sweep.dir?):\n  " + "\n  ".join(conflicts)
+        )
+    metrics_path = job_dir / "metrics.json"
+    if metrics_path.is_file():
+        try:
+            status = json.loads(metrics_path.read_text()).get("status")
+        except (OSError, ValueError):
+            status = None
+        if status == "completed":
+            return "completed"
+    return "unfinished" if (job_dir / "checkpoints" / "last.ckpt").is_file() else "new"
 
 
 def save_run_config(cfg: DictConfig, run_dir: Path) -> None:
@@ -214,23 +250,42 @@ def save_run_config(cfg: DictConfig, run_dir: Path) -> None:
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
 def main(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    from motion_rvq.callbacks import write_metrics
 
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
+    overrides = list(hydra_cfg.overrides.task)
+    in_sweep = hydra_cfg.mode == RunMode.MULTIRUN
     start = time.perf_counter()
     try:
         if cfg.get("resume"):
             run_dir = Path(cfg.resume)
-            cfg = resume_config(cfg, run_dir, list(hydra_cfg.overrides.task))
-        else:
-            save_run_config(cfg, run_dir)
+            cfg = resume_config(cfg, run_dir, overrides)
+        elif in_sweep:
+            state = sweep_job_state(cfg, run_dir, overrides)
+            if state == "completed":
+                print(f"motion-rvq-train: {run_dir} is already completed; skipped")
+                return None
+            if state == "unfinished":
+                cfg.ckpt_path = str(run_dir / "checkpoints" / "last.ckpt")
+                print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
+        save_run_config(cfg, run_dir)
         result = run_training(cfg, run_dir)
+    except RunDirConflict as e:  # stop the whole sweep: every job would meet another run's files
+        print(f"motion-rvq-train failed: {e}", file=sys.stderr)
+        sys.exit(1)
     except Exception as e:
         (run_dir / "error.log").write_text(traceback.format_exc())
+        if not (run_dir / "metrics.json").is_file() or isinstance(e, ConfigError):
+            write_metrics(run_dir / "metrics.json", "failed", 0, {}, error=f"{type(e).__name__}: {e}")
         print(
             f"motion-rvq-train failed: {type(e).__name__}: {e}\n  (traceback in {run_dir / 'error.log'})",
             file=sys.stderr,
         )
+        if in_sweep:
+            return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
         sys.exit(1)
     print(_summary(result, run_dir, time.perf_counter() - start))
     value = result.get("val/mpjpe_mm")

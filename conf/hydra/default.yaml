@@ -6,3 +6,6 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+callbacks:
+  sweep_status:
+    _target_: motion_rvq.sweeps.SweepStatus

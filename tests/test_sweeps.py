@@ -1,0 +1,112 @@
+"""Real `-m` sweeps of the training command: failures recorded, exit codes, resumable sweeps."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+TINY = ["debug=smoke", "callbacks.progress_bar=none"]
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory) -> dict[str, str]:
+    return {**os.environ, "MOTION_RVQ_DATA_DIR": str(tmp_path_factory.mktemp("data"))}
+
+
+def sweep_cmd(sweep_dir: Path, *overrides: str) -> list[str]:
+    return [sys.executable, "-m", "motion_rvq.train", "-m", *TINY, *overrides, f"hydra.sweep.dir={sweep_dir}"]
+
+
+def sweep(env: dict[str, str], sweep_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        sweep_cmd(sweep_dir, *overrides), capture_output=True, text=True, timeout=600, env=env
+    )
+
+
+def statuses(sweep_dir: Path) -> dict[str, dict]:
+    return {p.parent.name: json.loads(p.read_text()) for p in sorted(sweep_dir.glob("*/metrics.json"))}
+
+
+def test_a_2x2_sweep_leaves_four_completed_job_dirs(tmp_path, env):
+    proc = sweep(
+        env, tmp_path / "sw", "trainer.max_steps=4", "model.num_quantizers=1,2", "model.num_embeddings=16,32"
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    jobs = statuses(tmp_path / "sw")
+    assert sorted(jobs) == ["0", "1", "2", "3"]
+    assert all(m["status"] == "completed" and m["step"] == 4 for m in jobs.values())
+    assert "4 of 4 jobs completed" in proc.stdout
+
+
+def test_a_failing_job_is_recorded_the_others_complete_and_the_sweep_exits_non_zero(tmp_path, env):
+    proc = sweep(env, tmp_path / "sw", "trainer.max_steps=4", "model.num_embeddings=1,16,32")
+    assert proc.returncode != 0
+    jobs = statuses(tmp_path / "sw")
+    assert [jobs[j]["status"] for j in ("0", "1", "2")] == ["failed", "completed", "completed"]
+    assert "num_embeddings=1" in jobs["0"]["error"]
+    assert "2 of 3 jobs completed" in proc.stdout and "0 (failed)" in proc.stdout
+
+
+@pytest.mark.slow
+def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinished_one(tmp_path, env):
+    sw = tmp_path / "sw"
+    args = (
+        "trainer.max_steps=40",
+        "trainer.val_check_interval=20",
+        "callbacks.checkpoint.every_n_train_steps=2",
+        "model.num_quantizers=1,2",
+    )
+    proc = subprocess.Popen(
+        sweep_cmd(sw, *args),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
+    )
+    deadline = time.time() + 300
+    while not (sw / "1" / "checkpoints" / "last.ckpt").exists():  # job 0 done, job 1 under way
+        assert time.time() < deadline and proc.poll() is None, (
+            "the sweep ended before job 1 saved a checkpoint"
+        )
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    first = statuses(sw)
+    assert first["0"]["status"] == "completed" and first.get("1", {}).get("status") != "completed"
+    done_mtime = (sw / "0" / "metrics.json").stat().st_mtime_ns
+
+    again = sweep(env, sw, *args)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "0 is already completed; skipped" in again.stdout
+    assert "resuming the unfinished job" in again.stdout
+    assert (sw / "0" / "metrics.json").stat().st_mtime_ns == done_mtime  # not redone
+    final = statuses(sw)
+    assert final["1"]["status"] == "completed" and final["1"]["step"] == 40
+
+
+def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, env):
+    sw = tmp_path / "sw"
+    first = sweep(env, sw, "trainer.max_steps=3", "model.num_embeddings=16")
+    assert first.returncode == 0, first.stderr[-2000:]
+    before = (sw / "0" / "checkpoints" / "last.ckpt").read_bytes()
+    other = sweep(env, sw, "trainer.max_steps=3", "model.num_embeddings=32")
+    assert other.returncode != 0
+    assert "already holds a run of another config" in other.stderr
+    assert "model.num_embeddings: saved 16, given 32" in other.stderr
+    assert (sw / "0" / "checkpoints" / "last.ckpt").read_bytes() == before
+    assert statuses(sw)["0"]["status"] == "completed"
+
+
+@pytest.mark.slow
+def test_the_joblib_launcher_runs_the_jobs_in_parallel_processes(tmp_path, env):
+    proc = sweep(env, tmp_path / "sw", "trainer.max_steps=3", "model.num_quantizers=1,2", "+launcher=joblib")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    jobs = statuses(tmp_path / "sw")
+    assert sorted(jobs) == ["0", "1"] and all(m["status"] == "completed" for m in jobs.values())
