@@ -127,6 +127,7 @@ class MotionDataModule(LightningDataModule):
         builder_kwargs: Mapping[str, Any] | None = None,
         pin_memory: bool = False,
         drop_last: bool | None = None,
+        fps: float = 20.0,
     ) -> None:
         super().__init__()
         for key, minimum in (("batch_size", 1), ("num_workers", 0), ("window_length", 1), ("min_length", 1),
@@ -159,6 +160,9 @@ class MotionDataModule(LightningDataModule):
         self.mmap, self.on_bad_file, self.pin_memory = bool(mmap), on_bad_file, bool(pin_memory)
         # windows: whole batches only, as the published tokenizers train; whole motions: every one
         self.drop_last = (mode == "window") if drop_last is None else bool(drop_last)
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not fps > 0:
+            raise MotionDataError(f"data.fps={fps!r}: expected the motion's frame rate, a number > 0")
+        self.fps = float(fps)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.builder, self.builder_kwargs = builder, dict(builder_kwargs or {})
         self._dim = None if feature_dim is None else int(feature_dim)
@@ -177,6 +181,11 @@ class MotionDataModule(LightningDataModule):
         if self._dim is None:
             raise RuntimeError("feature_dim is known after setup() reads the data (or pass feature_dim=)")
         return self._dim
+
+    @property
+    def skeleton(self) -> str:
+        """The skeleton of the features: "smpl22" (263 dims) or "kit21" (251)."""
+        return {22: "smpl22", 21: "kit21"}.get(self.layout.num_joints, f"{self.layout.num_joints} joints")
 
     @property
     def layout(self) -> FeatureLayout:

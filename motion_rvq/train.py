@@ -61,6 +61,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             loss=OmegaConf.to_container(cfg.loss, resolve=True),
             optim=OmegaConf.to_container(cfg.optim, resolve=True),
             feature_dim=int(datamodule.feature_dim),
+            skeleton=datamodule.skeleton,
+            fps=datamodule.fps,
             mean=datamodule.mean,
             std=datamodule.std,
         )

@@ -6,6 +6,7 @@ data_dir: ${paths.data_dir}/demo
 builder: demo
 builder_kwargs: {}
 feature_dim: 263             # SMPL-22 HumanML3D features; the model's input_dim follows it
+fps: 20.0
 batch_size: 32
 num_workers: 0
 mode: window

@@ -5,6 +5,7 @@
 _target_: datamodules.MotionDataModule
 data_dir: ${paths.data_dir}/HumanML3D
 feature_dim: 263
+fps: 20.0
 batch_size: 256
 num_workers: 4
 mode: window

@@ -6,6 +6,7 @@
 _target_: datamodules.MotionDataModule
 data_dir: ${paths.data_dir}/KIT-ML
 feature_dim: 251
+fps: 12.5                    # KIT-ML frame rate
 batch_size: 512
 num_workers: 4
 mode: window

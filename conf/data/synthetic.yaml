@@ -6,6 +6,7 @@ builder: synthetic
 builder_kwargs:
   num_motions: 64
 feature_dim: 263
+fps: 20.0
 batch_size: 16
 num_workers: 0
 mode: window

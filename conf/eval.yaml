@@ -1,0 +1,22 @@
+# motion-rvq-eval ckpt_path=P: the MPJPE protocol of shared/spec/humanml3d.md on one split, with the
+# checkpoint's model and normalisation statistics. Pass the checkpoint's data: data=humanml3d, ...
+defaults:
+  - data: demo
+  - paths: default
+  - hydra: default
+  - _self_
+
+ckpt_path: null     # required: a .ckpt written by motion-rvq-train
+split: test         # train | val | test (the datamodule's length filters apply, as in validation)
+batch_size: 32
+repeats: 20         # see motion_rvq/eval.py: with crop=first every repeat gives the same number
+crop: first         # first: whole motions from frame 0 | random: the evaluation loaders' random crops
+seed: 42
+device: auto        # auto (cuda when available) | cpu | cuda | cuda:1 ...
+
+data:
+  pad_multiple: 1   # unused: eval batches raw motions itself, padded to the checkpoint's ratio
+
+hydra:
+  run:
+    dir: outputs/eval/${now:%Y-%m-%d}/${now:%H-%M-%S}

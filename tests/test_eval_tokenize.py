@@ -1,0 +1,208 @@
+"""motion-rvq-eval and motion-rvq-tokenize on a real tiny checkpoint, trained once in a subprocess."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+TRAIN = [
+    "data=synthetic",
+    "model.latent_dim=32",
+    "model.hidden_dim=64",
+    "model.num_embeddings=32",
+    "data.batch_size=16",
+    "callbacks.progress_bar=none",
+    "trainer.max_steps=6",
+]
+
+
+def run(module: str, *args: str, data_dir: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)}
+    cmd = [sys.executable, "-m", f"motion_rvq.{module}", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+
+
+def check(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
+    if proc.returncode != 0:
+        raise AssertionError(f"command failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("evaltok")
+    data = root / "data"
+    check(run("train", *TRAIN, f"hydra.run.dir={root / 'run'}", data_dir=data))
+    ckpt = root / "run" / "checkpoints" / "last.ckpt"
+    check(
+        run(
+            "eval", "data=synthetic", f"ckpt_path={ckpt}", "repeats=3",
+            f"hydra.run.dir={root / 'eval'}", data_dir=data,
+        )
+    )  # fmt: skip
+    check(
+        run(
+            "tokenize", "data=synthetic", f"ckpt_path={ckpt}", f"out_dir={root / 'tokens'}",
+            f"hydra.run.dir={root / 'tokrun'}", data_dir=data,
+        )
+    )  # fmt: skip
+    return {"root": root, "data": data, "ckpt": ckpt, "eval": root / "eval", "tokens": root / "tokens"}
+
+
+def compose(name: str, *overrides: str):
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    from motion_rvq.train import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return hydra_compose(config_name=name, overrides=list(overrides))
+
+
+def test_eval_json_has_the_contract_keys_and_sane_values(trained):
+    result = json.loads((trained["eval"] / "eval.json").read_text())
+    for key in ("mpjpe_mm", "mpjpe_mm_ci95", "mpjpe_mm_by_depth", "perplexity", "usage", "bits_per_second",
+                "feature_mae", "num_motions", "num_frames", "split", "ckpt_path", "note"):  # fmt: skip
+        assert key in result, key
+    assert result["mpjpe_mm"] > 0 and math.isfinite(result["mpjpe_mm"])
+    assert len(result["mpjpe_mm_by_depth"]) == 6 and result["mpjpe_mm_by_depth"][-1] == pytest.approx(
+        result["mpjpe_mm"]
+    )
+    assert len(result["usage"]) == len(result["perplexity"]) == 6
+    assert all(0 < u <= 1 for u in result["usage"]) and all(1 <= p <= 32 for p in result["perplexity"])
+    assert result["bits_per_second"] == pytest.approx(6 * 5 * 20 / 4)  # 6 layers x log2(32) bits x 5 steps/s
+    assert set(result["feature_mae"]) == {"root", "ric", "rot6d", "velocity", "contacts"}
+    assert result["split"] == "test" and result["num_motions"] > 0 and result["num_frames"] % 4 == 0
+    # crop=first: repeats only reshuffle batches, so the interval is 0 up to rounding
+    assert len(result["mpjpe_mm_repeats"]) == 3 and result["mpjpe_mm_ci95"] < 1e-6
+    assert str(trained["ckpt"]) == result["ckpt_path"]
+
+
+@pytest.mark.filterwarnings("ignore:.*isinstance.treespec")
+def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, monkeypatch, tmp_path):
+    import lightning as L
+    from hydra.utils import instantiate
+
+    from motion_rvq.eval import run_eval
+    from motion_rvq.module import RVQVAEModule
+
+    monkeypatch.setenv("MOTION_RVQ_DATA_DIR", str(trained["data"]))
+    ours = run_eval(compose("eval", "data=synthetic", f"ckpt_path={trained['ckpt']}", "split=val",
+                            "repeats=1"), tmp_path)  # fmt: skip
+    ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
+    module = RVQVAEModule(**ckpt["hyper_parameters"])
+    module.load_state_dict(ckpt["state_dict"])
+    dm = instantiate(compose("eval", "data=synthetic", "data.pad_multiple=4").data, _convert_="all")
+    trainer = L.Trainer(
+        accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False
+    )
+    (theirs,) = trainer.validate(module, datamodule=dm, verbose=False)
+    assert ours["mpjpe_mm"] == pytest.approx(theirs["val/mpjpe_mm"], rel=1e-4)
+    for k in range(1, 7):
+        assert ours["mpjpe_mm_by_depth"][k - 1] == pytest.approx(theirs[f"val/mpjpe_mm_depth{k}"], rel=1e-4)
+
+
+def test_eval_normalises_with_the_checkpoints_statistics_not_the_datas(trained, monkeypatch, tmp_path):
+    from motion_rvq.eval import run_eval
+
+    data = tmp_path / "data"
+    shutil.copytree(trained["data"], data)
+    stats = data / "synthetic"
+    np.save(stats / "Mean.npy", np.load(stats / "Mean.npy") + 0.5)
+    np.save(stats / "Std.npy", np.load(stats / "Std.npy") * 3.0)
+    monkeypatch.setenv("MOTION_RVQ_DATA_DIR", str(data))
+    result = run_eval(
+        compose("eval", "data=synthetic", f"ckpt_path={trained['ckpt']}", "repeats=1"), tmp_path
+    )
+    before = json.loads((trained["eval"] / "eval.json").read_text())
+    assert result["data_dir"] == str(stats)
+    assert result["mpjpe_mm"] == pytest.approx(before["mpjpe_mm"], rel=1e-9)
+    assert result["feature_mae"] == pytest.approx(before["feature_mae"], rel=1e-9)
+
+
+def test_tokens_are_int16_of_the_right_shape_and_decode_to_the_reconstruction(trained):
+    from datamodules.dataset import read_split
+    from motion_rvq.inference import load_tokenizer, load_tokens, tokens_to_features, tokens_to_joints
+
+    tok = load_tokenizer(trained["ckpt"])
+    data = trained["data"] / "synthetic"
+    names = read_split(data, "test")
+    index = json.loads((trained["tokens"] / "index.json").read_text())
+    assert index["names"] == names
+    for name, length, n in zip(index["names"], index["lengths"], index["token_lengths"], strict=True):
+        raw = np.load(data / "new_joint_vecs" / f"{name}.npy")
+        tokens = load_tokens(trained["tokens"] / f"{name}.npy")
+        assert tokens.dtype == np.int16 and tokens.shape == (6, math.ceil(len(raw) / 4)) == (6, n)
+        assert length == len(raw) and tokens.min() >= 0 and tokens.max() < 32
+        assert np.array_equal(tokens, tok.encode(raw).numpy())
+        decoded = tokens_to_features(tok, tokens, length=len(raw))
+        np.testing.assert_allclose(decoded, tok.reconstruct(raw).numpy(), atol=1e-4)
+        assert tokens_to_joints(tok, tokens, length=len(raw)).shape == (len(raw), 22, 3)
+        assert tok.decode(tokens[:2]).shape == (4 * n, 263)  # a prefix of the layers decodes too
+
+
+def test_index_json_is_complete(trained):
+    index = json.loads((trained["tokens"] / "index.json").read_text())
+    ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
+    assert index["ckpt_path"] == str(trained["ckpt"]) and index["config"] == ckpt["hyper_parameters"]
+    assert (index["num_quantizers"], index["num_embeddings"], index["downsampling_ratio"]) == (6, 32, 4)
+    assert index["fps"] == 20.0 and index["split"] == "test" and set(index["splits"]) == {"test"}
+    assert len(index["names"]) == len(index["lengths"]) == len(index["token_lengths"]) > 0
+
+
+def test_tokenizer_uses_the_checkpoint_statistics(trained):
+    from motion_rvq.inference import load_tokenizer
+
+    tok = load_tokenizer(trained["ckpt"])
+    state = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)["state_dict"]
+    x = np.random.default_rng(0).normal(size=(10, 263)).astype(np.float32)
+    out = tok.normalize(x)
+    assert isinstance(out, np.ndarray)
+    np.testing.assert_allclose(out, (x - state["mean"].numpy()) / state["std"].numpy(), rtol=1e-6)
+    np.testing.assert_allclose(tok.denormalize(out), x, rtol=1e-5, atol=1e-5)
+    assert not tok.model.training
+
+
+def test_a_state_dict_that_does_not_fit_the_config_lists_the_keys(trained, tmp_path):
+    from motion_rvq.checkpointing import CheckpointError
+    from motion_rvq.inference import load_tokenizer
+
+    ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
+    ckpt["hyper_parameters"]["model"]["num_embeddings"] = 64
+    bad = tmp_path / "other.ckpt"
+    torch.save(ckpt, bad)
+    with pytest.raises(CheckpointError, match=r"other\.ckpt.*quantizer\.layers\.0\..*\(32, 32\).*\(64, 32\)"):
+        load_tokenizer(bad)
+
+
+def test_missing_ckpt_path_is_a_clear_error(trained, tmp_path):
+    from motion_rvq.eval import EvalConfigError, run_eval
+
+    with pytest.raises(EvalConfigError, match="ckpt_path is required"):
+        run_eval(compose("eval", "data=synthetic"), tmp_path)
+    missing = tmp_path / "nowhere.ckpt"
+    proc = run("eval", "data=synthetic", f"ckpt_path={missing}", f"hydra.run.dir={tmp_path / 'e'}",
+               data_dir=trained["data"])  # fmt: skip
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(missing) in lines[0] and "does not exist" in lines[0]
+
+
+def test_a_truncated_checkpoint_gives_one_line_naming_the_file(trained, tmp_path):
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(trained["ckpt"].read_bytes()[:1000])
+    proc = run("tokenize", "data=synthetic", f"ckpt_path={truncated}", f"out_dir={tmp_path / 'o'}",
+               f"hydra.run.dir={tmp_path / 't'}", data_dir=trained["data"])  # fmt: skip
+    assert proc.returncode != 0
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and str(truncated) in lines[0] and "cannot be read" in lines[0]
+    assert not (tmp_path / "o" / "index.json").exists()
