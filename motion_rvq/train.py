@@ -283,7 +283,7 @@ def main(cfg: DictConfig) -> float | None:
         if not (run_dir / "metrics.json").is_file() or isinstance(e, ConfigError):
             write_metrics(run_dir / "metrics.json", "failed", 0, {}, error=f"{type(e).__name__}: {e}")
         print(
-            f"motion-rvq-train failed: {type(e).__name__}: {e}\n  (traceback in {run_dir / 'error.log'})",
+            f"motion-rvq-train failed: {type(e).__name__}: {e} (traceback in {run_dir / 'error.log'})",
             file=sys.stderr,
         )
         if in_sweep:
