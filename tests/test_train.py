@@ -227,7 +227,8 @@ def test_a_non_finite_loss_stops_training_naming_the_step_and_term(tmp_path, dat
         data_dir=data_dir,
     )
     assert proc.returncode != 0
-    assert "not finite at step" in proc.stderr and "Traceback" not in proc.stderr.strip().splitlines()[-2]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert "not finite at step" in last and "Traceback" not in proc.stderr
     m = metrics(run)
     assert m["status"] == "failed" and "not finite at step" in m["error"]
     ckpt = state(run)  # the last good checkpoint loads
