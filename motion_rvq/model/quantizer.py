@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from motion_rvq import distributed
 from motion_rvq._checks import check_float, check_int
 from motion_rvq.model.masking import check_mask
 
@@ -183,8 +184,15 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def initialize_from(self, x: Tensor) -> None:
-        """Set the codebook to K vectors sampled from x (M, d), with unit EMA counts."""
-        codes = sample_vectors(x, self.num_embeddings)
+        """Set the codebook to K vectors sampled from x (M, d), with unit EMA counts.
+
+        Under data parallelism the sample is drawn from every rank's vectors and rank 0's draw
+        is broadcast, so every rank starts from the codebook one process would have drawn.
+        """
+        x = distributed.all_gather_rows(x)
+        if x.shape[0] == 0:
+            return
+        codes = distributed.broadcast_(sample_vectors(x, self.num_embeddings))
         self.codebook.copy_(codes)
         self.embed_sum.copy_(codes)
         self.cluster_size.fill_(1.0)
@@ -198,21 +206,40 @@ class VectorQuantizer(nn.Module):
         """
         counts = torch.bincount(idx, minlength=self.num_embeddings)
         sums = torch.zeros_like(self.embed_sum).index_add_(0, idx, x)
+        distributed.all_reduce_sum_(counts, sums)  # the global batch's statistics (deviation 5)
         ema_inplace(self.cluster_size, counts.to(self.cluster_size.dtype), self.decay)
         ema_inplace(self.embed_sum, sums, self.decay)
         self.codebook.copy_(self.embed_sum / laplace_smoothing(self.cluster_size, self.eps).unsqueeze(1))
         return counts, self._restart_dead_codes(x)
 
     def _restart_dead_codes(self, x: Tensor) -> Tensor:
-        if self.dead_code_threshold <= 0 or x.shape[0] == 0:
+        if self.dead_code_threshold <= 0:
             return torch.zeros((), dtype=torch.long, device=x.device)
         dead = self.cluster_size < self.dead_code_threshold
-        fresh = x[torch.randint(x.shape[0], (self.num_embeddings,), device=x.device)]
+        if distributed.world_size() > 1:
+            fresh = self._fresh_codes_from_all_ranks(x, dead)
+        elif x.shape[0] == 0:
+            return torch.zeros((), dtype=torch.long, device=x.device)
+        else:
+            fresh = x[torch.randint(x.shape[0], (self.num_embeddings,), device=x.device)]
         keep = ~dead.unsqueeze(1)
         self.codebook.copy_(torch.where(keep, self.codebook, fresh))
         self.embed_sum.copy_(torch.where(keep, self.embed_sum, fresh * self.dead_code_threshold))
         self.cluster_size.masked_fill_(dead, self.dead_code_threshold)
         return dead.sum()
+
+    def _fresh_codes_from_all_ranks(self, x: Tensor, dead: Tensor) -> Tensor:
+        """K candidate codes drawn from every rank's vectors, the same on every rank (rank 0's
+        draw), as one process would draw them from the whole batch. The vectors are gathered
+        only when a code is dead, a decision every rank takes alike (the counts are global)."""
+        if bool(dead.any()):
+            everything = distributed.all_gather_rows(x)
+            pick = torch.randint(max(everything.shape[0], 1), (self.num_embeddings,), device=x.device)
+            fresh = everything[pick] if everything.shape[0] else self.codebook.clone()
+        else:  # draw all the same, so each rank's random stream moves as one process's would
+            torch.randint(max(x.shape[0], 1), (self.num_embeddings,), device=x.device)
+            fresh = self.codebook.clone()
+        return distributed.broadcast_(fresh)
 
     def num_dead_codes(self) -> Tensor:
         """Codes whose EMA count is below the restart threshold now."""
@@ -262,11 +289,12 @@ class _ResidualSTE(torch.autograd.Function):
         commit = z.new_zeros(())
         tokens = []
         for i, layer in enumerate(layers):
-            if update and not bool(layer.initialized) and m > 0:
+            collective = distributed.world_size() > 1  # every rank must join, also with no vectors
+            if update and not bool(layer.initialized) and (m > 0 or collective):
                 layer.initialize_from(r)
             idx = layer.nearest(r, workspace.get("scores", (m, layer.num_embeddings), r))
             torch.index_select(layer.codebook, 0, idx, out=codes)
-            if update and m > 0:
+            if update and (m > 0 or collective):
                 counts, restarted = layer.update(r, idx)
             else:
                 counts = torch.bincount(idx, minlength=layer.num_embeddings)
@@ -364,13 +392,17 @@ class ResidualVectorQuantizer(nn.Module):
 
     def draw_num_active(self) -> int:
         """How many layers this training batch uses (quantization dropout)."""
+        active = self.num_quantizers
         if (
             self.training
             and self.quantization_dropout > 0
             and float(torch.rand(())) < self.quantization_dropout
         ):
-            return int(torch.randint(1, self.num_quantizers + 1, ()))
-        return self.num_quantizers
+            active = int(torch.randint(1, self.num_quantizers + 1, ()))
+        if self.training and distributed.world_size() > 1:  # every rank takes rank 0's draw
+            device = self.layers[0].codebook.device
+            active = int(distributed.broadcast_(torch.tensor([active], device=device)))
+        return active
 
     def forward(self, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor, list[Tensor], Tensor]:
         """z (B, d, n), mask (B, n) bool -> (q (B, d, n), tokens: one (B, n) per active layer, commit).

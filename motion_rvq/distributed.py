@@ -1,0 +1,46 @@
+"""Collectives for the quantizer, decided at call time: Lightning builds the model before the
+process group exists, so nothing here is fixed at construction. Without a process group (or
+with one process) every function is the identity."""
+
+from __future__ import annotations
+
+import torch
+import torch.distributed as dist
+from torch import Tensor
+
+
+def world_size() -> int:
+    """Processes in the default group now (1 when there is none)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_world_size()
+    return 1
+
+
+def all_reduce_sum_(*tensors: Tensor) -> None:
+    """Sum each tensor over all ranks, in place."""
+    if world_size() > 1:
+        for t in tensors:
+            dist.all_reduce(t, op=dist.ReduceOp.SUM)
+
+
+def broadcast_(tensor: Tensor, src: int = 0) -> Tensor:
+    """Every rank gets rank `src`'s values, in place."""
+    if world_size() > 1:
+        dist.broadcast(tensor, src=src)
+    return tensor
+
+
+def all_gather_rows(x: Tensor) -> Tensor:
+    """(M_r, d) on each rank -> (sum of M_r, d) on every rank, rows in rank order (M_r may differ)."""
+    size = world_size()
+    if size == 1:
+        return x
+    count = torch.tensor([x.shape[0]], device=x.device)
+    counts = [torch.zeros_like(count) for _ in range(size)]
+    dist.all_gather(counts, count)
+    counts = [int(c) for c in counts]
+    padded = x.new_zeros((max(counts), *x.shape[1:]))
+    padded[: x.shape[0]] = x
+    parts = [torch.empty_like(padded) for _ in range(size)]
+    dist.all_gather(parts, padded)
+    return torch.cat([p[:c] for p, c in zip(parts, counts, strict=True)])
