@@ -110,8 +110,9 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         if not _validated_at(trainer, trainer.global_step):
             trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
         final = {**metrics_cb.collect(trainer)}
-        write_metrics(metrics_path, "completed", trainer.global_step, final)
-        return {"status": "completed", "step": trainer.global_step, **final}
+        step = trainer.global_step or _saved_step(run_dir / "checkpoints" / "last.ckpt")
+        write_metrics(metrics_path, "completed", step, final)
+        return {"status": "completed", "step": step, **final}
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
@@ -136,6 +137,14 @@ def quiet_lightning_tips() -> None:
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
         logging.getLogger(name).addFilter(_DropTips())
     warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")  # inside Lightning
+
+
+def _saved_step(path: Path) -> int:
+    """The step of a saved checkpoint: after a spawn-launched fit (ddp_spawn) the main process's
+    trainer has the trained weights back but not the loop's progress."""
+    from motion_rvq.checkpointing import load_checkpoint
+
+    return int(load_checkpoint(path)["global_step"]) if path.is_file() else 0
 
 
 def _validated_at(trainer: Any, step: int) -> bool:
