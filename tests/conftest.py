@@ -31,3 +31,14 @@ def wave_motion(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tenso
     speed = torch.rand(batch, 1, 1, generator=g) * 0.2 + 0.1
     harmonic = torch.linspace(0.5, 1.5, dim)[None, :, None]
     return torch.sin(speed * harmonic * t + phase * harmonic)
+
+
+# Overrides for a real but tiny training on the synthetic data, shared by the command tests.
+TINY_TRAINING = [
+    "data=synthetic",
+    "model.latent_dim=32",
+    "model.hidden_dim=64",
+    "model.num_embeddings=32",
+    "data.batch_size=16",
+    "callbacks.progress_bar=none",
+]

@@ -13,16 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_TRAINING
 
-TRAIN = [
-    "data=synthetic",
-    "model.latent_dim=32",
-    "model.hidden_dim=64",
-    "model.num_embeddings=32",
-    "data.batch_size=16",
-    "callbacks.progress_bar=none",
-    "trainer.max_steps=6",
-]
+TRAIN = [*TINY_TRAINING, "trainer.max_steps=6"]
 
 
 def run(module: str, *args: str, data_dir: Path) -> subprocess.CompletedProcess:

@@ -11,16 +11,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_TRAINING
 
-TINY = [
-    "data=synthetic",
-    "model.latent_dim=32",
-    "model.hidden_dim=64",
-    "model.num_embeddings=32",
-    "data.batch_size=16",
-    "callbacks.progress_bar=none",
-    "callbacks.num_render_motions=1",
-]
+TINY = [*TINY_TRAINING, "callbacks.num_render_motions=1"]
 
 
 def cli(*args: str, data_dir: Path | None = None) -> subprocess.CompletedProcess:
