@@ -27,7 +27,6 @@ from __future__ import annotations
 import math
 import os
 import sys
-import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -314,15 +313,9 @@ def run_eval(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
 def fail(command: str, error: Exception, run_dir: Path) -> None:
     """Exit 1 with one line on stderr; the traceback goes to run_dir/error.log."""
-    log = run_dir / "error.log"
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        log.write_text(traceback.format_exc())
-        where = f" (traceback in {log})"
-    except OSError:
-        where = ""
-    message = " ".join(str(error).split())
-    print(f"{command} failed: {type(error).__name__}: {message}{where}", file=sys.stderr)
+    from motion_rvq.train import report_failure
+
+    report_failure(command, error, run_dir)
     sys.exit(1)
 
 

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from motion_rvq.losses import compute_rvq_loss
-from motion_rvq.metrics import mpjpe_sums, protocol_lengths
+from motion_rvq.metrics import frames_mask, mpjpe_sums, protocol_lengths
 from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import code_perplexity, code_usage
 
@@ -101,7 +101,7 @@ class RVQVAEModule(L.LightningModule):
     # ------------------------------------------------------------------ shared
     def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
         motion = batch["motion"].transpose(1, 2)  # (B, D, N)
-        mask = batch["mask"] if lengths is None else _mask_from_lengths(lengths, motion.shape[-1])
+        mask = batch["mask"] if lengths is None else frames_mask(lengths, motion.shape[-1])
         use_mask = None if bool(mask.all()) else mask
         recon, tokens, commit = self.model(motion, use_mask)
         total, parts = compute_rvq_loss(recon, motion, commit, use_mask, **self.loss_weights)
@@ -231,14 +231,3 @@ class RVQVAEModule(L.LightningModule):
         self.log_dict({k: v.float() for k, v in logs.items()}, on_step=False, on_epoch=True, sync_dist=True)
         self.val_histograms = histograms
         self.last_validated_step = self.global_step
-
-    # ------------------------------------------------------------------ prediction helpers
-    @torch.no_grad()
-    def reconstruct(self, motion: Tensor, mask: Tensor | None = None) -> Tensor:
-        """Eval-mode reconstruction of normalised motion (B, N, D) -> (B, N, D)."""
-        recon, _, _ = self.model(motion.transpose(1, 2), mask)
-        return recon.transpose(1, 2)
-
-
-def _mask_from_lengths(lengths: Tensor, num_frames: int) -> Tensor:
-    return torch.arange(num_frames, device=lengths.device)[None, :] < lengths[:, None]

@@ -139,6 +139,19 @@ def quiet_lightning_tips() -> None:
     warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")  # inside Lightning
 
 
+def report_failure(command: str, error: BaseException, run_dir: Path) -> None:
+    """One line on stderr naming the error; the traceback goes to run_dir/error.log."""
+    log = run_dir / "error.log"
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        log.write_text(traceback.format_exc())
+        where = f" (traceback in {log})"
+    except OSError:
+        where = ""
+    message = " ".join(str(error).split())
+    print(f"{command} failed: {type(error).__name__}: {message}{where}", file=sys.stderr)
+
+
 def _saved_step(path: Path) -> int:
     """The step of a saved checkpoint: after a spawn-launched fit (ddp_spawn) the main process's
     trainer has the trained weights back but not the loop's progress."""
@@ -288,13 +301,9 @@ def main(cfg: DictConfig) -> float | None:
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
     except Exception as e:
-        (run_dir / "error.log").write_text(traceback.format_exc())
         if not (run_dir / "metrics.json").is_file() or isinstance(e, ConfigError):
             write_metrics(run_dir / "metrics.json", "failed", 0, {}, error=f"{type(e).__name__}: {e}")
-        print(
-            f"motion-rvq-train failed: {type(e).__name__}: {e} (traceback in {run_dir / 'error.log'})",
-            file=sys.stderr,
-        )
+        report_failure("motion-rvq-train", e, run_dir)
         if in_sweep:
             return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
         sys.exit(1)
