@@ -70,7 +70,8 @@ def run_tokenize(cfg: DictConfig) -> dict[str, Any]:
             try:
                 features = np.asarray(read_motion(path), dtype=np.float32)
             except (BadMotionFile, FileNotFoundError) as e:
-                raise MotionDataError(f"motion file {path} cannot be read: {e}") from None
+                reason = getattr(e, "reason", None) or str(e)
+                raise MotionDataError(f"motion file {path} cannot be read: {reason}") from None
             if features.ndim != 2 or features.shape[1] != tokenizer.feature_dim or len(features) < 1:
                 raise MotionDataError(
                     f"motion file {path} has shape {features.shape}: expected (T, {tokenizer.feature_dim}) "
