@@ -6,7 +6,8 @@ Training draws, each epoch, every kept motion once in a seeded order:
       (`short_windows="pad"`) or is left out of training (`short_windows="drop"`, as MoMask does).
   mode="motion": whole motions (cropped at random to `max_length`), in length-bucketed batches.
 Validation and test always use whole motions (their first `max_length` frames), in split-file order,
-so that metrics cover every frame and `limit_val_batches` sees a fair sample.
+so that metrics cover every frame and `limit_val_batches` sees a fair sample; under several processes
+each rank takes every R-th motion, and no motion is repeated to even out the ranks.
 
 Lengths (frames T of a file): motions with T < `min_length` are left out (counted in the log; normal
 for HumanML3D), as are motions with T > `drop_longer_than`; the literature keeps 40 <= T < 200 and
@@ -48,7 +49,12 @@ from datamodules.dataset import (
     scan_split,
 )
 from datamodules.io import save_npy_atomic
-from datamodules.samplers import EpochRandomSampler, LengthBucketBatchSampler, ResumableDataLoader
+from datamodules.samplers import (
+    EpochRandomSampler,
+    LengthBucketBatchSampler,
+    ResumableDataLoader,
+    UnpaddedDistributedSampler,
+)
 from datamodules.stats import compute_mean_std
 from motion_rvq.features.layout import FeatureLayout, layout_for_dim
 
@@ -267,14 +273,10 @@ class MotionDataModule(LightningDataModule):
         return loader
 
     def val_dataloader(self) -> DataLoader:
-        return DataLoader(
-            self.dataset("val"), batch_size=self.batch_size, shuffle=False, **self._loader_kwargs()
-        )
+        return self._eval_loader("val")
 
     def test_dataloader(self) -> DataLoader:
-        return DataLoader(
-            self.dataset("test"), batch_size=self.batch_size, shuffle=False, **self._loader_kwargs()
-        )
+        return self._eval_loader("test")
 
     def predict_dataloader(self) -> DataLoader:
         return self.test_dataloader()
@@ -432,6 +434,18 @@ class MotionDataModule(LightningDataModule):
             crop_length=self.window_length if windows else self.max_length,
             random_crop=role == "train",
             seed=self.seed,
+        )
+
+    def _eval_loader(self, role: str) -> DataLoader:
+        """Whole motions in split order; under a multi-process trainer, this rank's share of them,
+        every motion on exactly one rank (so that metric sums over the ranks count each once)."""
+        dataset = self.dataset(role)
+        trainer = self.trainer
+        sampler = None
+        if trainer is not None and trainer.world_size > 1:
+            sampler = UnpaddedDistributedSampler(dataset, trainer.world_size, trainer.global_rank)
+        return DataLoader(
+            dataset, batch_size=self.batch_size, shuffle=False, sampler=sampler, **self._loader_kwargs()
         )
 
     def _loader_kwargs(self) -> dict[str, Any]:

@@ -14,7 +14,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
-from torch.utils.data import BatchSampler, DataLoader, RandomSampler, Sampler
+from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, RandomSampler, Sampler
 
 ItemKey = tuple[int, int]  # (dataset index, epoch)
 _BATCH_STREAM, _ORDER_STREAM = 1, 0  # independent random streams drawn from (seed, epoch)
@@ -162,6 +162,30 @@ class LengthBucketBatchSampler(BatchSampler):
             raise ValueError(f"sampler state {state!r}: 'epoch' and 'batches' must be >= 0")
         self.set_epoch(epoch)
         self._pending = {"epoch": epoch, "batches": batches}
+
+
+class UnpaddedDistributedSampler(DistributedSampler):
+    """Evaluation on several ranks: rank r of R takes items r, r + R, r + 2R, ... of the dataset, in
+    order, so every item is evaluated exactly once over the ranks.
+
+    torch's DistributedSampler (which Lightning puts in every validation loader under DDP) pads
+    the ranks to equal counts with repeated items, which sums of errors would count twice. Ranks
+    may differ here by one item, which evaluation allows. Being a DistributedSampler, Lightning
+    keeps it as it is. With fewer items than ranks, the ranks past the last item take item
+    `rank % len(dataset)` (each rank needs a batch), counted twice.
+    """
+
+    def __init__(self, dataset: Any, num_replicas: int, rank: int) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False, drop_last=False)
+        n = len(dataset)
+        self.indices = list(range(rank, n, num_replicas)) or ([rank % n] if n else [])
+        self.num_samples = self.total_size = len(self.indices)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
 
 
 class ResumableDataLoader(DataLoader):

@@ -1,6 +1,6 @@
-"""Collectives for the quantizer, decided at call time: Lightning builds the model before the
-process group exists, so nothing here is fixed at construction. Without a process group (or
-with one process) every function is the identity."""
+"""Collectives for the quantizer and the masked BatchNorm, decided at call time: Lightning
+builds the model before the process group exists, so nothing here is fixed at construction.
+Without a process group (or with one process) every function is the identity."""
 
 from __future__ import annotations
 
@@ -21,6 +21,17 @@ def all_reduce_sum_(*tensors: Tensor) -> None:
     if world_size() > 1:
         for t in tensors:
             dist.all_reduce(t, op=dist.ReduceOp.SUM)
+
+
+def all_gather_stack(x: Tensor) -> Tensor:
+    """x of the same shape on each rank -> (world_size, *x.shape), rows in rank order, the same
+    on every rank ((1, *x.shape) without a process group)."""
+    size = world_size()
+    if size == 1:
+        return x.unsqueeze(0)
+    parts = [torch.empty_like(x) for _ in range(size)]
+    dist.all_gather(parts, x.contiguous())
+    return torch.stack(parts)
 
 
 def broadcast_(tensor: Tensor, src: int = 0) -> Tensor:

@@ -19,6 +19,8 @@ from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import code_perplexity, code_usage
 
 LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
+# validation: each term's sum over the set and what it is a mean over (frames, frame pairs, latent steps)
+VAL_TERMS = {"rec": "frames", "global": "frames", "vel": "pairs", "commit": "steps"}
 
 
 class NonFiniteLossError(RuntimeError):
@@ -53,12 +55,36 @@ def warmup_then(
     raise ValueError(f"optim.schedule={schedule!r}: expected one of constant, cosine, step")
 
 
+def compile_backend(value: Any) -> str | None:
+    """The `model.compile` setting -> the torch.compile backend for encoder and decoder, or None.
+
+    false (or null): not compiled; true: torch.compile's default backend, inductor; a string: that
+    backend ("eager" and "aot_eager" trace without generating code: for tests and debugging).
+    """
+    if value is None or value is False:
+        return None
+    if value is True:
+        return "inductor"
+    backends = sorted({*torch.compiler.list_backends(), "eager", "aot_eager"})  # + the debugging ones
+    if isinstance(value, str) and value in backends:
+        return value
+    raise ValueError(
+        f"model.compile={value!r}: expected false, true (torch.compile with inductor) or the name of a "
+        f"torch.compile backend ({', '.join(backends)})"
+    )
+
+
 class RVQVAEModule(L.LightningModule):
     """Trains an `RVQVAE` on batches of the contract: motion (B, N, D), mask (B, N), length (B,).
 
     model, loss, optim: plain dicts (the Hydra groups of the same names), kept as the
     checkpoint's hyperparameters, so checkpoints hold primitives only. `mean`/`std` (D,) are the
     data's normalisation statistics, kept as buffers in every checkpoint.
+
+    `compile` (or `model["compile"]`, the config key `model.compile`): see `compile_backend`.
+    Encoder and decoder are compiled in place (`nn.Module.compile`) in `configure_model`, so
+    state_dict keys, checkpoints and hyperparameters are the same with compile on or off.
+    Under mixed precision the quantizer, the losses and the metrics run in float32.
     """
 
     def __init__(
@@ -71,10 +97,14 @@ class RVQVAEModule(L.LightningModule):
         fps: float = 20.0,
         mean: Tensor | None = None,
         std: Tensor | None = None,
+        compile: bool | str = False,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=["mean", "std"])
+        model = dict(model)  # the saved model config builds an RVQVAE as it is: no `compile` in it
+        compile = compile_backend(model.pop("compile", compile))
+        self.save_hyperparameters(ignore=["mean", "std", "compile"])  # the same checkpoint either way
         self.model = RVQVAE(**model)
+        self.compile_backend = compile
         dim = feature_dim or self.model.input_dim
         self.loss_weights = {"global_weight": 1.5, "vel_weight": 2.0, "commit_weight": 0.02, **(loss or {})}
         self.optim_cfg = {
@@ -98,13 +128,23 @@ class RVQVAEModule(L.LightningModule):
         self.num_examples = 4
         self.last_validated_step: int | None = None
 
+    def configure_model(self) -> None:
+        """Compile encoder and decoder in place, once, in each process (after a spawn too)."""
+        if self.compile_backend is None:
+            return
+        for net in (self.model.encoder, self.model.decoder):
+            if getattr(net, "_compiled_call_impl", None) is None:
+                net.compile(backend=self.compile_backend)
+
     # ------------------------------------------------------------------ shared
     def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
         motion = batch["motion"].transpose(1, 2)  # (B, D, N)
         mask = batch["mask"] if lengths is None else frames_mask(lengths, motion.shape[-1])
         use_mask = None if bool(mask.all()) else mask
         recon, tokens, commit = self.model(motion, use_mask)
-        total, parts = compute_rvq_loss(recon, motion, commit, use_mask, **self.loss_weights)
+        recon = recon.float()  # bf16 under autocast: the losses and metrics in float32
+        with torch.autocast(device_type=recon.device.type, enabled=False):
+            total, parts = compute_rvq_loss(recon, motion.float(), commit, use_mask, **self.loss_weights)
         return recon, tokens, total, parts, mask
 
     # ------------------------------------------------------------------ training
@@ -157,11 +197,33 @@ class RVQVAEModule(L.LightningModule):
 
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
-        self._val = {}
+        self._val = self._zero_sums()
+
+    def _zero_sums(self) -> dict[str, Tensor]:
+        """Every sum that validation accumulates, at zero (float64). Every rank all-reduces the
+        same tensors in the same order, also a rank that saw no batch."""
+        zero = torch.zeros((), dtype=torch.float64, device=self.device)
+        depths = range(1, self.model.num_quantizers + 1)
+        keys = [f"{k}_sum" for k in VAL_TERMS] + ["frames", "pairs", "steps", "mpjpe_sum", "mpjpe_frames"]
+        sums = {k: zero for k in [*keys, *(f"mpjpe_sum_depth{k}" for k in depths)]}
+        codes = torch.zeros(self.model.quantizer.num_embeddings, dtype=torch.float64, device=self.device)
+        sums |= {f"counts_q{i}": codes for i in range(self.model.num_quantizers)}
+        return sums
 
     def _accumulate(self, key: str, value: Tensor) -> None:
-        value = value.detach().double()
-        self._val[key] = self._val[key] + value if key in self._val else value
+        self._val[key] = self._val[key] + value.detach().double()
+
+    def _global_sums(self) -> dict[str, Tensor]:
+        """The validation sums over every rank: one all-reduce of all of them packed together.
+
+        With the datamodule's unpadded distributed sampler each motion is counted exactly once."""
+        sums = self._val or self._zero_sums()
+        if self.trainer.world_size == 1:
+            return sums
+        flat = torch.cat([v.reshape(-1) for v in sums.values()])
+        flat = self.trainer.strategy.reduce(flat, reduce_op="sum")
+        parts = torch.split(flat, [v.numel() for v in sums.values()])
+        return {k: part.view_as(v) for (k, v), part in zip(sums.items(), parts, strict=True)}
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
         lengths = protocol_lengths(batch["length"], 4)
@@ -178,10 +240,15 @@ class RVQVAEModule(L.LightningModule):
         }
         lengths = lengths[keep]
         recon, _, _, parts, mask = self._forward(batch, lengths)
-        frames = mask.sum()
-        for k in LOSS_TERMS:
-            self._accumulate(f"{k}_sum", parts[k] * frames)
-        self._accumulate("frames", frames)
+        counts = {
+            "frames": mask.sum(),
+            "pairs": (mask[:, 1:] & mask[:, :-1]).sum(),
+            "steps": mask[:, :: self.model.downsampling_ratio].sum(),  # real latent steps
+        }
+        for k, over in VAL_TERMS.items():  # a batch's mean x its count: sums that add up exactly
+            self._accumulate(f"{k}_sum", parts[k] * counts[over])
+        for k, v in counts.items():
+            self._accumulate(k, v)
         motion = batch["motion"]
         if batch_idx == 0 and dataloader_idx == 0 and self.num_examples > 0:
             k = min(self.num_examples, motion.shape[0])
@@ -201,28 +268,29 @@ class RVQVAEModule(L.LightningModule):
         use_mask = None if bool(mask.all()) else mask
         tokens = self.model.encode_to_tokens(motion_t, use_mask)
         for k in range(1, self.model.num_quantizers + 1):
-            rec_k = self.model.decode_from_tokens(tokens[:k])[..., : motion_t.shape[-1]]
+            rec_k = self.model.decode_from_tokens(tokens[:k])[..., : motion_t.shape[-1]].float()
             err_k, _ = mpjpe_sums(rec_k.transpose(1, 2), motion, lengths, self.mean, self.std)
             self._accumulate(f"mpjpe_sum_depth{k}", err_k)
 
     def on_validation_epoch_end(self) -> None:
-        if not self._val:
+        totals = self._global_sums()
+        if not bool(totals["frames"] > 0):  # the same decision on every rank: the totals are global
             return
-        totals = {
-            k: self.trainer.strategy.reduce(v, reduce_op="sum") if self.trainer.world_size > 1 else v
-            for k, v in self._val.items()
-        }
-        frames = totals["frames"].clamp_min(1)
-        logs = {f"val/{k}": totals[f"{k}_sum"] / frames for k in LOSS_TERMS}
+        logs = {f"val/{k}": totals[f"{k}_sum"] / totals[over].clamp_min(1) for k, over in VAL_TERMS.items()}
+        w = self.loss_weights
+        logs["val/loss"] = (
+            logs["val/rec"]
+            + w["global_weight"] * logs["val/global"]
+            + w["vel_weight"] * logs["val/vel"]
+            + w["commit_weight"] * logs["val/commit"]
+        )  # the training objective on the whole validation set at once
         mpjpe_frames = totals["mpjpe_frames"].clamp_min(1)
         logs["val/mpjpe_mm"] = 1000 * totals["mpjpe_sum"] / mpjpe_frames
         for k in range(1, self.model.num_quantizers + 1):
             logs[f"val/mpjpe_mm_depth{k}"] = 1000 * totals[f"mpjpe_sum_depth{k}"] / mpjpe_frames
         histograms = {}
         for i in range(self.model.num_quantizers):
-            counts = totals.get(f"counts_q{i}")
-            if counts is None:
-                continue
+            counts = totals[f"counts_q{i}"]
             logs[f"val/perplexity_q{i}"] = code_perplexity(counts)
             logs[f"val/usage_q{i}"] = code_usage(counts)
             logs[f"val/dead_codes_q{i}"] = (counts == 0).sum().double()

@@ -11,3 +11,6 @@ quantization_dropout: 0.2
 hidden_dim: 512
 num_layers: 4
 dead_code_threshold: 1.0
+# torch.compile of encoder and decoder, in place (checkpoints are the same either way): false,
+# true (inductor) or a torch.compile backend name. Not part of the saved model config.
+compile: false

@@ -3,4 +3,8 @@ defaults:
   - gpu
 strategy: ddp
 devices: auto
-sync_batchnorm: false   # the masked BatchNorm reduces its statistics itself (see the DDP notes)
+# Keep false. The masked BatchNorm is its own SyncBatchNorm: in training under DDP it pools its
+# statistics over every rank's real frames, and the gradient through them, by itself. Lightning's
+# sync_batchnorm=true converts torch BatchNorm layers only (there are none here: it would do
+# nothing); torch's SyncBatchNorm in their place would count padded frames in the statistics.
+sync_batchnorm: false

@@ -1,4 +1,4 @@
-"""BatchNorm over real frames only."""
+"""BatchNorm over real frames only, synchronised across data-parallel ranks."""
 
 from __future__ import annotations
 
@@ -6,12 +6,19 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from motion_rvq import distributed
+
 
 class MaskedBatchNorm1d(nn.Module):
     """`nn.BatchNorm1d` whose batch statistics count only real frames.
 
     Holds the same parameters and buffers as `nn.BatchNorm1d` (same state_dict keys). It is
-    deliberately not a `_BatchNorm` subclass, so `convert_sync_batchnorm` leaves it alone.
+    deliberately not a `_BatchNorm` subclass, so `convert_sync_batchnorm` leaves it alone: it is
+    its own SyncBatchNorm. In training under an initialised process group of several ranks
+    (decided at each call, as the quantizer's collectives), the statistics are those of every
+    rank's real frames together, so every rank normalises alike and keeps the same running
+    stats, and the backward carries the gradient through the global statistics to every rank.
+    Statistics are computed in float32 whatever the input dtype (autocast).
 
     x: (B, C, N); mask: (B, N) bool or None (all frames real). Padded outputs are zero.
     """
@@ -31,30 +38,37 @@ class MaskedBatchNorm1d(nn.Module):
         return f"{self.num_features}, eps={self.eps}, momentum={self.momentum}"
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        if mask is None:
-            if self.training:
-                self.num_batches_tracked.add_(1)
+        m = None if mask is None else mask.unsqueeze(1).to(x.dtype)  # (B, 1, N)
+        if not self.training:
+            y = F.batch_norm(
+                x, self.running_mean, self.running_var, self.weight, self.bias, False, self.momentum, self.eps
+            )
+            return y if m is None else y * m
+        if distributed.world_size() > 1:
+            return self._synchronised(x, m)
+        if m is None:
+            self.num_batches_tracked.add_(1)
             return F.batch_norm(
                 x,
                 self.running_mean,
                 self.running_var,
                 self.weight,
                 self.bias,
-                self.training,
+                True,
                 self.momentum,
                 self.eps,
             )
-        m = mask.unsqueeze(1).to(x.dtype)  # (B, 1, N)
-        if not self.training:
-            y = F.batch_norm(
-                x, self.running_mean, self.running_var, self.weight, self.bias, False, self.momentum, self.eps
-            )
-            return y * m
-        mean, var, count = masked_moments(x, m)
+        mean, var, count = masked_moments(at_least_float32(x), at_least_float32(m))
         self._update_running_stats(mean, var, count)
         scale = self.weight * torch.rsqrt(var + self.eps)
         shift = self.bias - mean * scale
         return torch.addcmul(shift[None, :, None], x, scale[None, :, None]) * m
+
+    @torch.compiler.disable  # collectives: run eagerly, also inside a compiled encoder / decoder
+    def _synchronised(self, x: Tensor, m: Tensor | None) -> Tensor:
+        y, mean, var, count = _SyncMaskedBatchNorm.apply(x, m, self.weight, self.bias, self.eps)
+        self._update_running_stats(mean, var, count)
+        return y
 
     @torch.no_grad()
     def _update_running_stats(self, mean: Tensor, var: Tensor, count: Tensor) -> None:
@@ -62,6 +76,11 @@ class MaskedBatchNorm1d(nn.Module):
         unbiased = var * (count / (count - 1).clamp_min(1))
         self.running_mean.lerp_(mean.detach().to(self.running_mean.dtype), self.momentum)
         self.running_var.lerp_(unbiased.detach().to(self.running_var.dtype), self.momentum)
+
+
+def at_least_float32(x: Tensor) -> Tensor:
+    """x in float32, or in its own dtype when that is wider (statistics never in half precision)."""
+    return x.to(torch.promote_types(x.dtype, torch.float32))
 
 
 def masked_moments(x: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -77,3 +96,68 @@ def masked_moments(x: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     var = centred.pow(2).sum(dim=(0, 2)) / safe
     var = torch.where(count > 0, var, torch.ones_like(var))
     return mean, var, count
+
+
+def combine_moments(counts: Tensor, means: Tensor, m2s: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Pool per-rank moments (Chan et al.): counts (R,), means (R, C), centred sums of squares
+    m2s (R, C) -> (mean (C,), biased var (C,), count (scalar)) of all the ranks' positions.
+
+    Without any position the mean is 0 and the variance 1, as `masked_moments`.
+    """
+    count = counts.sum()
+    safe = count.clamp_min(1)
+    mean = (counts[:, None] * means).sum(0) / safe
+    m2 = m2s.sum(0) + (counts[:, None] * (means - mean).pow(2)).sum(0)
+    var = torch.where(count > 0, m2 / safe, torch.ones_like(m2))
+    return mean, var, count
+
+
+class _SyncMaskedBatchNorm(torch.autograd.Function):
+    """Masked batch norm with statistics pooled over every rank (one all-gather forward, one
+    all-reduce backward, as torch's SyncBatchNorm).
+
+    Forward: y = ((x - mean) * invstd * weight + bias) * m, mean and var over all ranks' real
+    positions. Backward, with g = dy * m and xhat = (x - mean) * invstd:
+      dx = m * weight * invstd * (g - sum(g) / N - xhat * sum(g * xhat) / N), sums over all ranks;
+      dweight = sum(g * xhat), dbias = sum(g), over this rank (data parallelism averages them).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, m: Tensor | None, weight: Tensor, bias: Tensor, eps: float):
+        xf = at_least_float32(x)
+        mf = torch.ones_like(xf[:, :1]) if m is None else m.to(xf.dtype)
+        local_mean, local_var, local_count = masked_moments(xf, mf)
+        local_m2 = local_var * local_count  # centred sum of squares (0 without positions)
+        local = torch.cat([local_count.view(1), local_mean, local_m2])
+        gathered = distributed.all_gather_stack(local)  # (R, 1 + 2C)
+        c = x.shape[1]
+        mean, var, count = combine_moments(gathered[:, 0], gathered[:, 1 : 1 + c], gathered[:, 1 + c :])
+        invstd = torch.rsqrt(var + eps)
+        xhat = (xf - mean[None, :, None]) * invstd[None, :, None]
+        y = torch.addcmul(bias.to(xf.dtype)[None, :, None], xhat, weight.to(xf.dtype)[None, :, None])
+        if m is not None:
+            y = y * mf
+        ctx.save_for_backward(x, mf if m is not None else None, weight, mean, invstd, count)
+        ctx.mark_non_differentiable(mean, var, count)
+        out_dtype = torch.promote_types(x.dtype, weight.dtype)
+        return y.to(out_dtype), mean, var, count
+
+    @staticmethod
+    def backward(ctx, grad_y: Tensor, *_):
+        x, mf, weight, mean, invstd, count = ctx.saved_tensors
+        g = grad_y.to(mean.dtype) if mf is None else grad_y.to(mean.dtype) * mf
+        xhat = (x.to(mean.dtype) - mean[None, :, None]) * invstd[None, :, None]
+        sum_g = g.sum(dim=(0, 2))
+        sum_g_xhat = (g * xhat).sum(dim=(0, 2))
+        totals = torch.cat([sum_g, sum_g_xhat])
+        distributed.all_reduce_sum_(totals)  # every rank, always: the collective must match
+        n = count.clamp_min(1)
+        c = x.shape[1]
+        mean_g, mean_g_xhat = totals[:c] / n, totals[c:] / n
+        scale = (weight.to(invstd.dtype) * invstd)[None, :, None]
+        grad_x = (g - mean_g[None, :, None] - xhat * mean_g_xhat[None, :, None]) * scale
+        if mf is not None:
+            grad_x = grad_x * mf
+        grad_weight = sum_g_xhat.to(weight.dtype) if ctx.needs_input_grad[2] else None
+        grad_bias = sum_g.to(weight.dtype) if ctx.needs_input_grad[3] else None
+        return grad_x.to(x.dtype), None, grad_weight, grad_bias, None

@@ -1,0 +1,307 @@
+"""One-GPU check of motion-rvq: environment, throughput, and bf16-mixed against fp32.
+
+Sized to finish in under 10 minutes on one H100 with the defaults (estimated, not yet timed on one):
+
+1. The environment: GPU, driver-visible memory, torch / CUDA / cuDNN / Lightning versions.
+2. Quality (PASS / FAIL): the real `motion-rvq-train trainer=gpu` on the default data (data=demo,
+   built from pybullet's mocap clips on first use) for `--steps` steps with the same seed and a
+   cosine learning-rate decay to 0 (the final models are settled ones, not points of a noisy
+   trajectory), once with trainer.precision=32-true and once with bf16-mixed; bf16's final
+   val/mpjpe_mm (metrics.json) must lie within `--tolerance` (2%) of fp32's.
+3. Throughput: a real Lightning fit of the seed model (the default model config) on batches of
+   `--batch` x `--frames`-frame windows (256 x 64, as MoMask trains its tokenizer) of synthetic
+   motion, TensorBoard logging every step, in bf16-mixed and in fp32 (and, with time left, in
+   bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
+   `--warmup` warm-up steps (data loading in `--workers` processes included).
+
+    benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR]
+    python benchmarks/gpu_check.py --device cpu --steps 2 --batch 4 --bench-steps 2 --warmup 1 \
+        --motions 64 --workers 0 --compile-backend eager   # a smoke run of every code path, no GPU
+
+Exit status: 0 PASS, 1 FAIL (or a training failed), 2 no CUDA device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import lightning as L
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+PRECISIONS = ("32-true", "bf16-mixed")
+
+
+def environment(device: str) -> dict[str, str]:
+    env = {
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cuda": str(torch.version.cuda),
+        "cudnn": str(torch.backends.cudnn.version()) if torch.backends.cudnn.is_available() else "none",
+        "lightning": L.__version__,
+        "device": "cpu",
+    }
+    if device == "cuda":
+        props = torch.cuda.get_device_properties(0)
+        env["device"] = f"{props.name}, {props.total_memory / 2**30:.0f} GiB, sm_{props.major}{props.minor}"
+        env["gpus_visible"] = str(torch.cuda.device_count())
+        env["tf32"] = (
+            f"cudnn {torch.backends.cudnn.allow_tf32}, matmul {torch.backends.cuda.matmul.allow_tf32}"
+        )
+    return env
+
+
+def train_command() -> list[str]:
+    """`motion-rvq-train`, the console script beside this Python, else the one on PATH."""
+    here = Path(sys.executable).parent / "motion-rvq-train"
+    found = here if here.exists() else shutil.which("motion-rvq-train")
+    if found is None:
+        raise SystemExit("gpu_check: motion-rvq-train not found: install the project (pip install -e .)")
+    return [str(found)]
+
+
+def quality_run(args: argparse.Namespace, precision: str, out: Path, data_dir: Path) -> dict:
+    """The real training command for `args.steps` steps; its metrics.json, and the wall time."""
+    run_dir = out / f"quality_{precision}"
+    overrides = [
+        "trainer=gpu",
+        f"trainer.precision={precision}",
+        f"trainer.max_steps={args.steps}",
+        f"trainer.val_check_interval={args.steps}",
+        "optim.schedule=cosine",  # annealed to 0: both runs end settled, so noise does not decide
+        f"callbacks.checkpoint.every_n_train_steps={args.steps}",
+        "callbacks.progress_bar=none",
+        f"seed={args.seed}",
+        f"hydra.run.dir={run_dir}",
+    ]
+    if args.device == "cpu":
+        overrides.append("trainer.accelerator=cpu")
+    overrides += args.override
+    env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)}
+    start = time.perf_counter()
+    proc = subprocess.run(train_command() + overrides, capture_output=True, text=True, env=env, cwd=ROOT)
+    took = time.perf_counter() - start
+    (run_dir / "gpu_check.log").parent.mkdir(parents=True, exist_ok=True)
+    (run_dir / "gpu_check.log").write_text(proc.stdout + "\n--- stderr ---\n" + proc.stderr)
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        metrics = {"status": "failed", "error": "no metrics.json"}
+    if proc.returncode != 0 and metrics.get("status") == "completed":
+        metrics = {**metrics, "status": "failed", "error": f"exit {proc.returncode}"}
+    if metrics.get("status") != "completed":
+        tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
+        print(
+            f"  {precision}: training failed ({metrics.get('error')}); log in {run_dir / 'gpu_check.log'}\n{tail}"
+        )
+    return {"precision": precision, "wall_s": took, **metrics}
+
+
+class StepTimer(L.Callback):
+    """Wall time from the end of step `warmup` to the end of the last step (device synchronised)."""
+
+    def __init__(self, warmup: int, device: str) -> None:
+        self.warmup, self.device = warmup, device
+        self.start = self.end = 0.0
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if trainer.global_step not in (self.warmup, trainer.max_steps):
+            return
+        if self.device == "cuda":
+            torch.cuda.synchronize()
+        if trainer.global_step == self.warmup:
+            self.start = time.perf_counter()
+        else:
+            self.end = time.perf_counter()
+
+
+def throughput_run(args: argparse.Namespace, precision: str, compile_backend: str | None, work: Path) -> dict:
+    """A real Lightning fit of the seed model; steps/s and frames/s after the warm-up."""
+    from datamodules import MotionDataModule
+    from motion_rvq.logging import RunLogger
+    from motion_rvq.module import RVQVAEModule
+
+    L.seed_everything(args.seed, verbose=False)
+    dm = MotionDataModule(
+        data_dir=work / "synthetic",
+        builder="synthetic",
+        builder_kwargs={"num_motions": args.motions},
+        batch_size=args.batch,
+        window_length=args.frames,
+        mode="window",
+        short_windows="drop",
+        min_length=args.frames,
+        seed=args.seed,
+        num_workers=args.workers,
+        pin_memory=args.device == "cuda",
+    )
+    dm.prepare_data()
+    dm.setup("fit")
+    model = {"input_dim": 263, "output_dim": 263, "compile": compile_backend or False}  # the seed model
+    module = RVQVAEModule(model=model, feature_dim=263, mean=dm.mean, std=dm.std)
+    timer = StepTimer(args.warmup, args.device)
+    name = f"{precision}_{compile_backend or 'eager'}"
+    logger = RunLogger(save_dir=str(work / name), name="tensorboard", version="", default_hp_metric=False)
+    trainer = L.Trainer(
+        accelerator="gpu" if args.device == "cuda" else "cpu",
+        devices=1,
+        precision=precision,
+        max_steps=args.warmup + args.bench_steps,
+        logger=logger,
+        callbacks=[timer],
+        log_every_n_steps=1,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        benchmark=args.device == "cuda",
+        deterministic=False,
+    )
+    if args.device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    trainer.fit(module, datamodule=dm)
+    seconds = timer.end - timer.start
+    steps_per_s = args.bench_steps / seconds
+    peak = torch.cuda.max_memory_allocated() / 2**30 if args.device == "cuda" else float("nan")
+    return {
+        "precision": precision,
+        "compile": compile_backend or "off",
+        "steps_per_s": steps_per_s,
+        "frames_per_s": steps_per_s * args.batch * args.frames,
+        "peak_gib": peak,
+    }
+
+
+def quiet_lightning() -> None:
+    """No start-up banners and tips from the in-process fits: the table is the output."""
+    for name in ("lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")
+    warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", choices=("cuda", "cpu"), default="cuda")
+    parser.add_argument("--steps", type=int, default=2000, help="training steps of each quality run")
+    parser.add_argument(
+        "--tolerance", type=float, default=0.02, help="allowed |bf16 - fp32| / fp32 of val/mpjpe_mm"
+    )
+    parser.add_argument("--seed", type=int, default=42)
+    parser.add_argument("--batch", type=int, default=256, help="throughput: windows per batch")
+    parser.add_argument("--frames", type=int, default=64, help="throughput: frames per window")
+    parser.add_argument("--motions", type=int, default=1024, help="throughput: synthetic motions")
+    parser.add_argument("--workers", type=int, default=4, help="throughput: data loader workers")
+    parser.add_argument("--warmup", type=int, default=10, help="throughput: steps left out of the timing")
+    parser.add_argument("--bench-steps", type=int, default=60, help="throughput: timed steps")
+    parser.add_argument("--compile-backend", default="inductor", help="the extra compiled throughput line")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled throughput line")
+    parser.add_argument(
+        "--budget-s", type=float, default=540, help="skip the compiled line past 60%% of this"
+    )
+    parser.add_argument("--out", type=Path, help="where runs and gpu_check.json go (default: a temp dir)")
+    parser.add_argument("override", nargs="*", help="more motion-rvq-train overrides for the quality runs")
+    args = parser.parse_args()
+    if args.warmup < 1 or args.bench_steps < 1 or args.steps < 1:
+        parser.error("--warmup, --bench-steps and --steps must be >= 1")
+
+    if args.device == "cuda" and not torch.cuda.is_available():
+        print(
+            f"gpu_check: no CUDA device (torch {torch.__version__}, built with CUDA {torch.version.cuda}): "
+            "run it on a machine with an NVIDIA GPU and a CUDA build of torch, or pass --device cpu for a "
+            "smoke run",
+            file=sys.stderr,
+        )
+        return 2
+    quiet_lightning()
+    start = time.perf_counter()
+    out = (args.out or Path(tempfile.mkdtemp(prefix="gpu_check_"))).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir = Path(os.environ.get("MOTION_RVQ_DATA_DIR", out / "data"))
+
+    env = environment(args.device)
+    print("environment: " + ", ".join(f"{k} {v}" for k, v in env.items()), flush=True)
+
+    print(
+        f"quality: motion-rvq-train trainer=gpu, data=demo, {args.steps} steps (cosine lr), seed {args.seed}",
+        flush=True,
+    )
+    quality = [quality_run(args, p, out, data_dir) for p in PRECISIONS]
+    by = {q["precision"]: q for q in quality}
+    ok = all(q.get("status") == "completed" and isinstance(q.get("val/mpjpe_mm"), float) for q in quality)
+    rel = None
+    if ok:
+        ref, bf16 = by["32-true"]["val/mpjpe_mm"], by["bf16-mixed"]["val/mpjpe_mm"]
+        rel = (bf16 - ref) / ref
+        ok = abs(rel) <= args.tolerance
+
+    print(f"throughput: seed model, batch {args.batch} x {args.frames} frames, {args.bench_steps} steps "
+          f"after {args.warmup} warm-up", flush=True)  # fmt: skip
+    runs = [("bf16-mixed", None), ("32-true", None)]
+    throughput = []
+    for precision, backend in runs:
+        throughput.append(throughput_run(args, precision, backend, out / "throughput"))
+    skipped = None
+    if not args.no_compile:
+        if time.perf_counter() - start > 0.6 * args.budget_s:
+            skipped = f"compiled line skipped: {time.perf_counter() - start:.0f} s spent of a {args.budget_s:.0f} s budget"
+        else:
+            try:
+                throughput.append(
+                    throughput_run(args, "bf16-mixed", args.compile_backend, out / "throughput")
+                )
+            except Exception as e:  # an optional line: report, never fail the check for it
+                skipped = f"compiled line failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"
+
+    print()
+    print(
+        f"motion-rvq gpu_check on {env['device']} (torch {env['torch']}, CUDA {env['cuda']}, cuDNN {env['cudnn']})"
+    )
+    print(
+        f"{'throughput':<12} {'precision':<11} {'compile':<9} {'steps/s':>8} {'frames/s':>11} {'peak GiB':>9}"
+    )
+    for t in throughput:
+        print(
+            f"{'':<12} {t['precision']:<11} {t['compile']:<9} {t['steps_per_s']:>8.2f} "
+            f"{t['frames_per_s']:>11,.0f} {t['peak_gib']:>9.2f}"
+        )
+    if skipped:
+        print(f"{'':<12} ({skipped})")
+    print(f"{'quality':<12} {'precision':<11} {'status':<9} {'mpjpe mm':>8} {'wall s':>11}")
+    for q in quality:
+        mpjpe = q.get("val/mpjpe_mm")
+        shown = f"{mpjpe:.2f}" if isinstance(mpjpe, float) else "n/a"
+        print(f"{'':<12} {q['precision']:<11} {q.get('status', '?'):<9} {shown:>8} {q['wall_s']:>11.0f}")
+    verdict = "PASS" if ok else "FAIL"
+    diff = f"{rel:+.2%}" if rel is not None else "n/a"
+    print(
+        f"{verdict}: bf16-mixed val/mpjpe_mm vs fp32 {diff} (limit +-{args.tolerance:.0%}), {args.steps} steps"
+    )
+    print(f"total {time.perf_counter() - start:.0f} s; runs and gpu_check.json in {out}")
+    summary = {
+        "environment": env,
+        "throughput": throughput,
+        "throughput_note": skipped,
+        "quality": quality,
+        "relative_difference": rel,
+        "verdict": verdict,
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+    }
+    (out / "gpu_check.json").write_text(json.dumps(summary, indent=2, default=str))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

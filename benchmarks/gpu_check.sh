@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# One-GPU check of motion-rvq, sized for under 10 minutes on one H100: the environment, throughput
+# of the seed model in bf16-mixed and fp32 (and compiled, with time left), and bf16-mixed vs fp32
+# quality on data=demo through the real motion-rvq-train (PASS within 2% of fp32's val/mpjpe_mm).
+# Run from anywhere with the project's environment active (a CUDA build of torch):
+#   benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR] [overrides...]
+# Options: python benchmarks/gpu_check.py --help. Exit status: 0 PASS, 1 FAIL, 2 no CUDA device.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+if command -v nvidia-smi >/dev/null 2>&1; then
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader || true
+fi
+exec "$PY" benchmarks/gpu_check.py "$@"
