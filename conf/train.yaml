@@ -16,3 +16,4 @@ defaults:
 seed: 42
 ckpt_path: null   # a .ckpt to resume from, training in this run's directory
 resume: null      # a run directory to continue in, with its saved config and TensorBoard run
+resume_fallback: false  # resume=<dir>: if last.ckpt cannot be used, continue from the newest good checkpoint of the run

@@ -42,6 +42,7 @@ from datamodules.dataset import (
     MotionDataError,
     MotionDataset,
     MotionFile,
+    SplitScan,
     common_dim,
     format_problems,
     read_features,
@@ -176,6 +177,7 @@ class MotionDataModule(LightningDataModule):
         self._mean: np.ndarray | None = None
         self._std: np.ndarray | None = None
         self._datasets: dict[str, MotionDataset] = {}
+        self._scans: dict[str, SplitScan] = {}
         self._train_loader: ResumableDataLoader | None = None
         self._resume_state: dict[str, int] | None = None
 
@@ -240,6 +242,7 @@ class MotionDataModule(LightningDataModule):
         if not roles:
             return
         self._check_data_dir()
+        self._check_given_dim()
         skipped: list[tuple[Path, str]] = []
         raw = self._load_stats(skipped) if self._mean is None else {}
         for role in roles:
@@ -317,9 +320,33 @@ class MotionDataModule(LightningDataModule):
                 f"{self.data_dir / MOTION_DIR} not found: expected the motion files as {MOTION_DIR}/<name>.npy"
             )
 
+    def _scan(self, role: str) -> SplitScan:
+        """The split's file list and headers, read once per setup."""
+        if role not in self._scans:
+            self._scans[role] = scan_split(self.data_dir, self.splits[role])
+        return self._scans[role]
+
+    def _check_given_dim(self) -> None:
+        """A data.feature_dim that most train motions do not have is the config's mistake: say
+        so before any statistics file is compared with it."""
+        if self._dim is None or self._dim_source != "data.feature_dim":
+            return
+        scan = self._scan("train")
+        majority = common_dim(scan.files)
+        if (
+            majority is not None
+            and majority != self._dim
+            and 2 * sum(f.dim == majority for f in scan.files) > len(scan.files)
+        ):
+            raise MotionDataError(
+                f"data.feature_dim={self._dim}: the motions of {self.data_dir} have {majority} features "
+                f"(e.g. {next(f.path for f in scan.files if f.dim == majority)}); set data.feature_dim={majority} "
+                "or point data.data_dir at the matching dataset"
+            )
+
     def _read(self, role: str, skipped: list[tuple[Path, str]]) -> _RawSplit:
         """Scan, check the feature dim, read and check the data of one split."""
-        scan = scan_split(self.data_dir, self.splits[role])
+        scan = self._scan(role)
         majority = common_dim(scan.files)
         if self._dim is None:
             self._dim, self._dim_source = majority, f"the most common dim in {scan.split}.txt"

@@ -66,3 +66,108 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         return load_checkpoint(
             path, map_location=map_location if map_location is not None else "cpu", lightning=False
         )
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        out.update(_flatten(value, f"{prefix}{key}."))
+    return {k.rstrip("."): v for k, v in out.items()}
+
+
+def incompatibilities(checkpoint: dict[str, Any], module: torch.nn.Module, limit: int = 8) -> list[str]:
+    """Why `checkpoint` cannot continue training `module`: the model config keys that differ
+    (from the checkpoint's hyper_parameters), then the state_dict keys that are missing,
+    unexpected or of another shape. Empty when it fits."""
+    problems = []
+    saved_hp = checkpoint.get("hyper_parameters") or {}
+    current_hp = dict(getattr(module, "hparams", {}) or {})
+    if isinstance(saved_hp.get("model"), dict) and isinstance(current_hp.get("model"), dict):
+        old, new = _flatten(saved_hp["model"]), _flatten(current_hp["model"])
+        for key in sorted(set(old) | set(new)):
+            if old.get(key) != new.get(key):
+                problems.append(f"model.{key}: checkpoint {old.get(key)!r}, config {new.get(key)!r}")
+    saved = checkpoint.get("state_dict") or {}
+    current = module.state_dict()
+    shapes = [
+        f"{k}: checkpoint {tuple(saved[k].shape)}, model {tuple(current[k].shape)}"
+        for k in current
+        if k in saved and isinstance(saved[k], torch.Tensor) and saved[k].shape != current[k].shape
+    ]
+    missing = [k for k in current if k not in saved]
+    unexpected = [k for k in saved if k not in current]
+    for label, keys in (("shape", shapes), ("missing", missing), ("unexpected", unexpected)):
+        if keys:
+            more = f" (+{len(keys) - limit} more)" if len(keys) > limit else ""
+            problems.append(f"{label} state_dict keys: " + "; ".join(keys[:limit]) + more)
+    return problems
+
+
+def check_compatible(path: str | os.PathLike, checkpoint: dict[str, Any], module: torch.nn.Module) -> None:
+    """CheckpointError naming the file and every mismatching key, if `checkpoint` (loaded from
+    `path`) was written for another configuration than `module`'s."""
+    problems = incompatibilities(checkpoint, module)
+    if problems:
+        raise CheckpointError(
+            f"checkpoint {path} was written for another configuration: " + "; ".join(problems)
+        )
+
+
+def checkpoint_step(checkpoint: dict[str, Any]) -> int:
+    return int(checkpoint.get("global_step", 0) or 0)
+
+
+def resume_candidates(checkpoint_dir: str | os.PathLike) -> list[Path]:
+    """A run's checkpoints in the order resume tries them: last.ckpt, previous.ckpt, then the
+    others (the best ones), newest file first."""
+    directory = Path(checkpoint_dir)
+    first = [directory / "last.ckpt", directory / "previous.ckpt"]
+    others = sorted(
+        (p for p in directory.glob("*.ckpt") if p not in first),
+        key=lambda p: p.stat().st_mtime,
+        reverse=True,
+    )
+    return [p for p in first if p.is_file()] + others
+
+
+def choose_resume_checkpoint(
+    checkpoint_dir: str | os.PathLike, module: torch.nn.Module | None = None, fallback: bool = False
+) -> tuple[Path | None, list[str]]:
+    """The checkpoint to resume a run from, and what was wrong with those passed over.
+
+    Without `fallback` that is last.ckpt, which must be whole and fit `module` (CheckpointError
+    otherwise, saying how to fall back). With `fallback`, the newest (by step) readable and
+    fitting one of `resume_candidates`. (None, []) when the run has written no checkpoint yet.
+    """
+    candidates = resume_candidates(checkpoint_dir)
+    if not candidates:
+        return None, []
+    if not fallback:
+        path = Path(checkpoint_dir) / "last.ckpt"
+        try:
+            checkpoint = load_checkpoint(path)
+            if module is not None:
+                check_compatible(path, checkpoint, module)
+        except CheckpointError as e:
+            raise CheckpointError(
+                f"{e}; resume_fallback=true resumes from the newest good checkpoint of the run instead "
+                f"({', '.join(p.name for p in candidates if p != path) or 'there is none'})"
+            ) from None
+        return path, []
+    good: list[tuple[int, Path]] = []
+    rejected: list[str] = []
+    for path in candidates:
+        try:
+            checkpoint = load_checkpoint(path)
+            if module is not None:
+                check_compatible(path, checkpoint, module)
+        except CheckpointError as e:
+            rejected.append(str(e))
+            continue
+        good.append((checkpoint_step(checkpoint), path))
+    if not good:
+        raise CheckpointError(f"no usable checkpoint in {checkpoint_dir}: " + " | ".join(rejected))
+    best_step = max(step for step, _ in good)
+    return next(path for step, path in good if step == best_step), rejected

@@ -19,14 +19,23 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from motion_rvq.config_checks import ConfigError, check_overrides, validate_config
+
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 RUN_CONFIG = "config.yaml"
+# Set while a run trains with a DDP strategy whose launcher starts the other ranks as new
+# processes of this command: they read the job's exact config from it instead of the command
+# line, so under `-m` they run their one job, never the whole sweep again.
+DDP_CHILD_ENV = "MOTION_RVQ_DDP_JOB"
 RESUMABLE_OVERRIDES = (
     "trainer.max_steps",
     "trainer.max_epochs",
     "trainer.val_check_interval",
     "resume",
+    "resume_fallback",
     "ckpt_path",
+    "callbacks.extra",
+    "model.compile",
     "data.num_workers",
     "callbacks.progress_bar",
 )
@@ -37,8 +46,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     import lightning as L
     from hydra.utils import instantiate
 
-    from motion_rvq.callbacks import ExactResume, LastCheckpoint, MetricsJson, write_metrics
-    from motion_rvq.checkpointing import AtomicCheckpointIO, load_checkpoint
+    from motion_rvq.callbacks import ExactResume, LastCheckpoint, MetricsJson, Preempted, write_metrics
+    from motion_rvq.checkpointing import AtomicCheckpointIO, check_compatible, load_checkpoint
     from motion_rvq.logging import RunLogger, make_progress_bar
     from motion_rvq.media import ValidationMedia
     from motion_rvq.module import RVQVAEModule
@@ -48,10 +57,17 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     metrics_path = run_dir / "metrics.json"
     trainer = None
     metrics_cb = MetricsJson(metrics_path)
+    last_cb = LastCheckpoint(
+        run_dir / "checkpoints" / "last.ckpt", int(cfg.callbacks.checkpoint.every_n_train_steps)
+    )
+    rank_zero = launched_as_rank_zero()
     try:
+        validate_config(cfg)
+        if rank_zero:
+            remove_partial_writes(run_dir / "checkpoints")
         ckpt_path = cfg.get("ckpt_path")
         if ckpt_path:
-            load_checkpoint(ckpt_path)  # fail early, naming the file, if it cannot be used
+            checkpoint = load_checkpoint(ckpt_path)  # fail early, naming the file, if it cannot be used
         L.seed_everything(int(cfg.seed), workers=True, verbose=False)
         datamodule = instantiate(cfg.data, _convert_="all")
         datamodule.prepare_data()
@@ -66,12 +82,23 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             mean=datamodule.mean,
             std=datamodule.std,
         )
+        resumed_step = None
+        if ckpt_path:
+            check_compatible(ckpt_path, checkpoint, module)
+            resumed_step = int(checkpoint.get("global_step", 0))
+            del checkpoint
+        elif cfg.get("resume"):
+            ckpt_path = resume_checkpoint(run_dir, module, bool(cfg.get("resume_fallback")), rank_zero)
+            resumed_step = _saved_step(Path(ckpt_path)) if ckpt_path else None
+        # TensorBoard drops what an interrupted earlier session logged past the resumed step
+        purge = {} if resumed_step is None else {"purge_step": resumed_step}
         logger = RunLogger(
             save_dir=str(run_dir),
             name=cfg.logger.name,
             version="",
             default_hp_metric=False,
             run_config=OmegaConf.to_container(cfg, resolve=True),
+            **purge,
         )
         ckpt_cfg = cfg.callbacks.checkpoint
         checkpoint_cb = L.pytorch.callbacks.ModelCheckpoint(
@@ -89,8 +116,9 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             metrics_cb,
             ExactResume(),
             checkpoint_cb,
-            LastCheckpoint(run_dir / "checkpoints" / "last.ckpt", int(ckpt_cfg.every_n_train_steps)),
+            last_cb,
             ValidationMedia(int(cfg.callbacks.num_render_motions)),
+            *(instantiate(extra) for extra in cfg.callbacks.get("extra") or []),
         ]
         bar = make_progress_bar(cfg.callbacks.progress_bar)
         if bar is not None:
@@ -104,20 +132,161 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             default_root_dir=str(run_dir),
             enable_progress_bar=bar is not None,
         )
-        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
-        if trainer.interrupted:
-            raise RuntimeError("training was interrupted")
-        if not _validated_at(trainer, trainer.global_step):
-            trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
+        with ddp_child_config(cfg, run_dir, ckpt_path, trainer):
+            try:
+                trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
+            except Preempted:
+                step = last_cb.stopped_at or trainer.global_step
+                if trainer.is_global_zero:
+                    write_metrics(
+                        metrics_path,
+                        "interrupted",
+                        step,
+                        metrics_cb.collect(trainer),
+                        note="SIGTERM: stopped after writing checkpoints/last.ckpt; resume to continue",
+                    )
+                return {"status": "interrupted", "step": step}
+            if trainer.interrupted:
+                raise RuntimeError("training was interrupted")
+            if not _validated_at(trainer, trainer.global_step):  # the same launched ranks validate
+                trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
         final = {**metrics_cb.collect(trainer)}
         step = trainer.global_step or _saved_step(run_dir / "checkpoints" / "last.ckpt")
-        write_metrics(metrics_path, "completed", step, final)
+        if trainer.is_global_zero and rank_zero:
+            write_metrics(metrics_path, "completed", step, final)
         return {"status": "completed", "step": step, **final}
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
-        write_metrics(metrics_path, "failed", step, metrics, error=f"{type(e).__name__}: {e}")
+        if rank_zero:
+            write_metrics(metrics_path, "failed", step, metrics, error=f"{type(e).__name__}: {e}")
         raise
+
+
+def launched_as_rank_zero() -> bool:
+    """False in a process that a launcher started as another rank than 0 (Lightning's DDP
+    launcher, torchrun, SLURM tasks): such a process writes none of the run's files."""
+    return all(os.environ.get(key, "0") == "0" for key in ("RANK", "SLURM_PROCID", "LOCAL_RANK", "NODE_RANK"))
+
+
+def remove_partial_writes(directory: Path) -> None:
+    """Delete the temporary files of checkpoint writes that a kill interrupted (never a file
+    under a final name: those are whole)."""
+    for path in directory.glob(".*.tmp") if directory.is_dir() else []:
+        path.unlink(missing_ok=True)
+
+
+def resume_checkpoint(run_dir: Path, module: Any, fallback: bool, rank_zero: bool = True) -> str | None:
+    """The checkpoint that `resume=run_dir` continues from (see `choose_resume_checkpoint`);
+    None, with a warning, when the run was stopped before its first checkpoint. A last.ckpt
+    passed over by the fallback is renamed to last.ckpt.bad, so that it never becomes the
+    previous.ckpt of a later save."""
+    from motion_rvq.checkpointing import choose_resume_checkpoint
+
+    log = logging.getLogger(__name__)
+    directory = run_dir / "checkpoints"
+    path, rejected = choose_resume_checkpoint(directory, module, fallback=fallback)
+    if path is None:
+        log.warning(
+            "resume: %s holds no checkpoint yet (stopped before the first one); training from step 0",
+            directory,
+        )
+        return None
+    for problem in rejected:
+        log.warning("resume_fallback: passed over %s", problem)
+    last = directory / "last.ckpt"
+    if path != last and last.is_file() and rank_zero:
+        os.replace(last, last.with_name("last.ckpt.bad"))
+    if rejected:
+        log.warning("resume_fallback: resuming from %s", path)
+    return str(path)
+
+
+class ddp_child_config:
+    """While the block runs: the job's resolved config in DDP_CHILD_ENV, for the ranks that a
+    DDP launcher starts as new processes of this command (see `run_ddp_child`).
+
+    Lightning's launcher leaves the ranks' variables (LOCAL_RANK, WORLD_SIZE, MASTER_PORT, ...)
+    in this process and the process group open. After the block both are undone, so that the
+    next job of a sweep run by this process launches its own ranks instead of waiting forever
+    for the last job's. And Lightning builds the ranks' command line from Hydra's run.dir,
+    which in a multirun is not the job's directory: it is set to the job's.
+    """
+
+    KEYS = (DDP_CHILD_ENV, "MASTER_ADDR", "MASTER_PORT", "NODE_RANK", "LOCAL_RANK", "WORLD_SIZE")
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, ckpt_path: str | None, trainer: Any = None) -> None:
+        job = OmegaConf.to_container(cfg, resolve=True)
+        self.trainer = trainer
+        job["ckpt_path"] = ckpt_path
+        job["resume"] = None
+        self.run_dir = run_dir
+        self.value = json.dumps({"run_dir": str(run_dir), "config": job})
+        self.launching = "LOCAL_RANK" not in os.environ  # else torchrun, SLURM or a parent started us
+        self.saved: dict[str, str | None] = {}
+
+    def __enter__(self) -> None:
+        if not self.launching:
+            return
+        self.saved = {key: os.environ.get(key) for key in self.KEYS}
+        os.environ[DDP_CHILD_ENV] = self.value
+        from hydra.core.hydra_config import HydraConfig
+
+        if HydraConfig.initialized():
+            from omegaconf import read_write
+
+            run = HydraConfig.get().run
+            with read_write(run):
+                run.dir = str(self.run_dir)
+
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        if not self.launching:
+            return
+        self._end_launched_ranks(failed=exc_type is not None)
+        for key, value in self.saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        import torch.distributed as dist
+
+        if dist.is_available() and dist.is_initialized():
+            dist.destroy_process_group()
+
+    def _end_launched_ranks(self, failed: bool) -> None:
+        """Wait for the ranks this job launched (a moment, after a failure; then kill them), and
+        stop Lightning's watcher of them, which SIGKILLs this whole process when one of them
+        exits non-zero: a failed job of a sweep must not take the sweep down with it."""
+        import subprocess
+        import threading
+
+        launcher = getattr(getattr(self.trainer, "strategy", None), "launcher", None)
+        procs = list(getattr(launcher, "procs", None) or [])
+        for thread in threading.enumerate():
+            if type(thread).__name__ == "_ChildProcessObserver":
+                thread._child_processes = []  # its next check then finds nothing to watch and ends
+        for proc in procs:
+            try:
+                proc.wait(timeout=15 if failed else 120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def run_ddp_child(payload: str) -> None:
+    """A rank started by Lightning's DDP launcher: train the job of the payload (the launching
+    rank's exact config and run dir), whatever the command line says."""
+    job = json.loads(payload)
+    rank = os.environ.get("LOCAL_RANK", "?")
+    run_dir = Path(job["run_dir"])
+    try:
+        run_training(OmegaConf.create(job["config"]), run_dir)
+    except Exception as e:
+        print(
+            f"motion-rvq-train (rank {rank}) failed: {type(e).__name__}: {' '.join(str(e).split())}",
+            file=sys.stderr,
+        )
+        sys.exit(1)
 
 
 class _DropTips(logging.Filter):
@@ -139,15 +308,17 @@ def quiet_lightning_tips() -> None:
     warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")  # inside Lightning
 
 
-def report_failure(command: str, error: BaseException, run_dir: Path) -> None:
+def report_failure(command: str, error: BaseException, run_dir: Path, traceback_log: bool = True) -> None:
     """One line on stderr naming the error; the traceback goes to run_dir/error.log."""
     log = run_dir / "error.log"
+    where = ""
     try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        log.write_text(traceback.format_exc())
-        where = f" (traceback in {log})"
+        if traceback_log:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            log.write_text(traceback.format_exc())
+            where = f" (traceback in {log})"
     except OSError:
-        where = ""
+        pass
     message = " ".join(str(error).split())
     print(f"{command} failed: {type(error).__name__}: {message}{where}", file=sys.stderr)
 
@@ -174,10 +345,6 @@ def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
         f"  metrics:      {run_dir / 'metrics.json'}",
     ]
     return "\n".join(lines)
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot run, found before training starts."""
 
 
 class RunDirConflict(ConfigError):
@@ -234,7 +401,9 @@ def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictC
         if key in RESUMABLE_OVERRIDES and key not in ("resume", "ckpt_path"):
             OmegaConf.update(saved, key, OmegaConf.select(cfg, key), force_add=True)
     saved.resume = str(run_dir)
-    saved.ckpt_path = str(run_dir / "checkpoints" / "last.ckpt")
+    saved.ckpt_path = cfg.get("ckpt_path")  # given explicitly; else the run's own checkpoints
+    if "resume_fallback" in _override_keys(overrides):
+        saved.resume_fallback = cfg.get("resume_fallback")
     return saved
 
 
@@ -293,9 +462,11 @@ def main(cfg: DictConfig) -> float | None:
                 print(f"motion-rvq-train: {run_dir} is already completed; skipped")
                 return None
             if state == "unfinished":
-                cfg.ckpt_path = str(run_dir / "checkpoints" / "last.ckpt")
+                cfg.resume = str(run_dir)
                 print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
-        save_run_config(cfg, run_dir)
+        validate_config(cfg)
+        if launched_as_rank_zero():
+            save_run_config(cfg, run_dir)
         result = run_training(cfg, run_dir)
     except RunDirConflict as e:  # stop the whole sweep: every job would meet another run's files
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
@@ -303,15 +474,35 @@ def main(cfg: DictConfig) -> float | None:
     except Exception as e:
         if not (run_dir / "metrics.json").is_file() or isinstance(e, ConfigError):
             write_metrics(run_dir / "metrics.json", "failed", 0, {}, error=f"{type(e).__name__}: {e}")
-        report_failure("motion-rvq-train", e, run_dir)
+        report_failure("motion-rvq-train", e, run_dir, traceback_log=not isinstance(e, ConfigError))
         if in_sweep:
             return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
         sys.exit(1)
+    if result["status"] == "interrupted":
+        print(
+            f"motion-rvq-train stopped by SIGTERM at step {result['step']}; checkpoint written; "
+            f"continue with: motion-rvq-train resume={run_dir}",
+            file=sys.stderr,
+        )
+        return None
     print(_summary(result, run_dir, time.perf_counter() - start))
     value = result.get("val/mpjpe_mm")
     return value if isinstance(value, float) else None
 
 
-if __name__ == "__main__":
-    os.environ.setdefault("HYDRA_FULL_ERROR", "0")
+def cli() -> None:
+    """`motion-rvq-train`: a rank started by a DDP launcher trains its job; otherwise the
+    command line's keys are checked (one line per mistake) and Hydra runs `main`."""
+    payload = os.environ.get(DDP_CHILD_ENV)
+    if payload and os.environ.get("LOCAL_RANK", "0") != "0":
+        run_ddp_child(payload)
+        return
+    problem = check_overrides(CONFIG_DIR, "train", sys.argv[1:])
+    if problem:
+        print(f"motion-rvq-train: bad override {problem}", file=sys.stderr)
+        sys.exit(2)
     main()
+
+
+if __name__ == "__main__":
+    cli()

@@ -477,7 +477,7 @@ def test_missing_split_file_is_an_error_naming_it(data_dir):
 def test_files_of_another_feature_dim_than_feature_dim_are_an_error_naming_both(data_dir):
     with pytest.raises(
         MotionDataError,
-        match=rf"have {D} features .*train_000.npy.*263 are expected \(from data.feature_dim\)",
+        match=rf"^data.feature_dim=263: the motions of .* have {D} features \(e.g. .*train_000.npy\); set data.feature_dim={D}",
     ):
         make_dm(data_dir, feature_dim=263).setup("fit")
 

@@ -110,3 +110,28 @@ def test_the_joblib_launcher_runs_the_jobs_in_parallel_processes(tmp_path, env):
     assert proc.returncode == 0, proc.stderr[-2000:]
     jobs = statuses(tmp_path / "sw")
     assert sorted(jobs) == ["0", "1"] and all(m["status"] == "completed" for m in jobs.values())
+
+
+@pytest.mark.slow
+def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_ranks(tmp_path, env):
+    """trainer=ddp starts the other ranks as new processes of the command; under -m they must
+    run their job, not the sweep again (the Hydra multirun + Lightning ddp conflict), and a job
+    that fails on its ranks is recorded without taking the sweep down or hanging it."""
+    proc = sweep(
+        env,
+        tmp_path / "sw",
+        "trainer=ddp",
+        "trainer.accelerator=cpu",
+        "trainer.devices=2",
+        "trainer.precision=32-true",
+        "trainer.max_steps=4",
+        "optim.warmup_steps=0",
+        "optim.lr=1e30,2e-4,3e-4",
+    )
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert sorted(p.name for p in (tmp_path / "sw").iterdir() if p.is_dir()) == ["0", "1", "2"]
+    jobs = statuses(tmp_path / "sw")
+    assert jobs["0"]["status"] == "failed" and "NonFiniteLossError" in jobs["0"]["error"]
+    assert all(jobs[j]["status"] == "completed" and jobs[j]["step"] == 4 for j in ("1", "2"))
+    assert (proc.stdout + proc.stderr).count("Starting with 2 processes") == 3  # each job, both ranks
+    assert "2 of 3 jobs completed" in proc.stdout
