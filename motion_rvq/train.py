@@ -261,7 +261,7 @@ class ddp_child_config:
         import threading
 
         launcher = getattr(getattr(self.trainer, "strategy", None), "launcher", None)
-        procs = list(getattr(launcher, "procs", None) or [])
+        procs = [p for p in getattr(launcher, "procs", None) or [] if isinstance(p, subprocess.Popen)]
         for thread in threading.enumerate():
             if type(thread).__name__ == "_ChildProcessObserver":
                 thread._child_processes = []  # its next check then finds nothing to watch and ends
