@@ -371,3 +371,15 @@ def check_overrides(config_dir: str, config_name: str, argv: list[str]) -> str |
 
 
 _MISSING = object()
+
+
+def checked_hydra_main(command: str, config_dir: str, config_name: str, main: Any) -> None:
+    """Run the Hydra app `main` after `check_overrides`: a bad key or group option on the
+    command line is one line on stderr and exit code 2."""
+    import sys
+
+    problem = check_overrides(config_dir, config_name, sys.argv[1:])
+    if problem:
+        print(f"{command}: bad override {problem}", file=sys.stderr)
+        sys.exit(2)
+    main()

@@ -345,6 +345,13 @@ def main(cfg: DictConfig) -> float | None:
     return result["mpjpe_mm"]
 
 
+def cli() -> None:
+    """`motion-rvq-eval`: the command line's keys checked (one line per mistake), then the Hydra app."""
+    from motion_rvq.config_checks import checked_hydra_main
+
+    checked_hydra_main("motion-rvq-eval", CONFIG_DIR, "eval", main)
+
+
 if __name__ == "__main__":
     os.environ.setdefault("HYDRA_FULL_ERROR", "0")
-    main()
+    cli()

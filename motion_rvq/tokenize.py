@@ -117,6 +117,13 @@ def main(cfg: DictConfig) -> None:
     )
 
 
+def cli() -> None:
+    """`motion-rvq-tokenize`: the command line's keys checked (one line per mistake), then the Hydra app."""
+    from motion_rvq.config_checks import checked_hydra_main
+
+    checked_hydra_main("motion-rvq-tokenize", CONFIG_DIR, "tokenize", main)
+
+
 if __name__ == "__main__":
     os.environ.setdefault("HYDRA_FULL_ERROR", "0")
-    main()
+    cli()

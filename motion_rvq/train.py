@@ -19,7 +19,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from motion_rvq.config_checks import ConfigError, check_overrides, validate_config
+from motion_rvq.config_checks import ConfigError, checked_hydra_main, validate_config
 
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 RUN_CONFIG = "config.yaml"
@@ -497,11 +497,7 @@ def cli() -> None:
     if payload and os.environ.get("LOCAL_RANK", "0") != "0":
         run_ddp_child(payload)
         return
-    problem = check_overrides(CONFIG_DIR, "train", sys.argv[1:])
-    if problem:
-        print(f"motion-rvq-train: bad override {problem}", file=sys.stderr)
-        sys.exit(2)
-    main()
+    checked_hydra_main("motion-rvq-train", CONFIG_DIR, "train", main)
 
 
 if __name__ == "__main__":

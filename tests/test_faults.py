@@ -326,3 +326,13 @@ def test_fault_injection_suite(tmp_path):
     assert figures["sigterm"]["ok"] and figures["sigterm"]["resumed_bitwise"], figures["sigterm"]
     assert figures["crashes_without_clear_message"] == 0, figures["unclear"]
     assert proc.returncode == 0, proc.stdout[-3000:]
+
+
+@pytest.mark.parametrize(("config", "argv", "needle"), [
+    ("eval", ["ckpt_path=x", "splt=test"], "unknown key 'splt' in the config; the config has: data, paths, ckpt_path"),
+    ("tokenize", ["data=kitt"], "data=kitt is not an option of the data group"),
+    ("eval", ["ckpt_path=x", "split=test", "data=synthetic"], None),
+])  # fmt: skip
+def test_eval_and_tokenize_check_their_command_lines_too(config, argv, needle):
+    problem = check_overrides(CONFIG_DIR, config, argv)
+    assert problem == needle if needle is None else needle in problem
