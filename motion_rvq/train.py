@@ -132,7 +132,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             default_root_dir=str(run_dir),
             enable_progress_bar=bar is not None,
         )
-        with ddp_child_config(cfg, run_dir, ckpt_path, trainer):
+        with LaunchedRanks(cfg, run_dir, ckpt_path, trainer):
             try:
                 trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
             except Preempted:
@@ -202,7 +202,7 @@ def resume_checkpoint(run_dir: Path, module: Any, fallback: bool, rank_zero: boo
     return str(path)
 
 
-class ddp_child_config:
+class LaunchedRanks:
     """While the block runs: the job's resolved config in DDP_CHILD_ENV, for the ranks that a
     DDP launcher starts as new processes of this command (see `run_ddp_child`).
 
