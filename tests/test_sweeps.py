@@ -135,3 +135,29 @@ def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_r
     assert all(jobs[j]["status"] == "completed" and jobs[j]["step"] == 4 for j in ("1", "2"))
     assert (proc.stdout + proc.stderr).count("Starting with 2 processes") == 3  # each job, both ranks
     assert "2 of 3 jobs completed" in proc.stdout
+
+
+@pytest.mark.slow
+def test_trainer_ddp_cpu_runs_resumes_and_sweeps_with_one_dir_per_run(tmp_path, env):
+    """Two gloo processes (ddp_spawn): one run dir with one metrics.json and one last.ckpt, a
+    resumed run that continues to the new max_steps, and a 2-job sweep with 2 job dirs."""
+    import torch
+
+    run = tmp_path / "runs" / "ddp"
+    base = [sys.executable, "-m", "motion_rvq.train", *TINY, "trainer=ddp_cpu"]
+    first = subprocess.run([*base, "trainer.max_steps=4", f"hydra.run.dir={run}"],
+                           capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert [p.name for p in (tmp_path / "runs").iterdir()] == ["ddp"]
+    assert json.loads((run / "metrics.json").read_text())["step"] == 4
+    assert sorted(p.name for p in (run / "checkpoints").glob("last*.ckpt")) == ["last.ckpt"]
+    resumed = subprocess.run([sys.executable, "-m", "motion_rvq.train", f"resume={run}", "trainer.max_steps=8"],
+                             capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["step"] == 8
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 8
+    proc = sweep(env, tmp_path / "sw", "trainer=ddp_cpu", "trainer.max_steps=3", "model.num_embeddings=16,32")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert sorted(p.name for p in (tmp_path / "sw").iterdir() if p.is_dir()) == ["0", "1"]
+    assert all(m["status"] == "completed" for m in statuses(tmp_path / "sw").values())
