@@ -141,33 +141,43 @@ def choose_resume_checkpoint(
     otherwise, saying how to fall back). With `fallback`, the newest (by step) readable and
     fitting one of `resume_candidates`. (None, []) when the run has written no checkpoint yet.
     """
+    path, _, rejected = pick_resume_checkpoint(checkpoint_dir, module, fallback)
+    return path, rejected
+
+
+def pick_resume_checkpoint(
+    checkpoint_dir: str | os.PathLike, module: torch.nn.Module | None = None, fallback: bool = False
+) -> tuple[Path | None, int | None, list[str]]:
+    """`choose_resume_checkpoint`, with the chosen checkpoint's step (each file is read once)."""
     candidates = resume_candidates(checkpoint_dir)
     if not candidates:
-        return None, []
+        return None, None, []
     if not fallback:
         path = Path(checkpoint_dir) / "last.ckpt"
         try:
-            checkpoint = load_checkpoint(path)
-            if module is not None:
-                check_compatible(path, checkpoint, module)
+            return path, _usable_step(path, module), []
         except CheckpointError as e:
             raise CheckpointError(
                 f"{e}; resume_fallback=true resumes from the newest good checkpoint of the run instead "
                 f"({', '.join(p.name for p in candidates if p != path) or 'there is none'})"
             ) from None
-        return path, []
     good: list[tuple[int, Path]] = []
     rejected: list[str] = []
     for path in candidates:
         try:
-            checkpoint = load_checkpoint(path)
-            if module is not None:
-                check_compatible(path, checkpoint, module)
+            good.append((_usable_step(path, module), path))
         except CheckpointError as e:
             rejected.append(str(e))
-            continue
-        good.append((checkpoint_step(checkpoint), path))
     if not good:
         raise CheckpointError(f"no usable checkpoint in {checkpoint_dir}: " + " | ".join(rejected))
-    best_step = max(step for step, _ in good)
-    return next(path for step, path in good if step == best_step), rejected
+    step, path = max(good, key=lambda item: item[0])  # the first listed among equal steps
+    return path, step, rejected
+
+
+def _usable_step(path: Path, module: torch.nn.Module | None) -> int:
+    """The step of the checkpoint at `path`; CheckpointError if it is unreadable or does not
+    fit `module`."""
+    checkpoint = load_checkpoint(path)
+    if module is not None:
+        check_compatible(path, checkpoint, module)
+    return checkpoint_step(checkpoint)

@@ -47,7 +47,12 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     from hydra.utils import instantiate
 
     from motion_rvq.callbacks import ExactResume, LastCheckpoint, MetricsJson, Preempted, write_metrics
-    from motion_rvq.checkpointing import AtomicCheckpointIO, check_compatible, load_checkpoint
+    from motion_rvq.checkpointing import (
+        AtomicCheckpointIO,
+        check_compatible,
+        checkpoint_step,
+        load_checkpoint,
+    )
     from motion_rvq.logging import RunLogger, make_progress_bar
     from motion_rvq.media import ValidationMedia
     from motion_rvq.module import RVQVAEModule
@@ -85,11 +90,12 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         resumed_step = None
         if ckpt_path:
             check_compatible(ckpt_path, checkpoint, module)
-            resumed_step = int(checkpoint.get("global_step", 0))
+            resumed_step = checkpoint_step(checkpoint)
             del checkpoint
         elif cfg.get("resume"):
-            ckpt_path = resume_checkpoint(run_dir, module, bool(cfg.get("resume_fallback")), rank_zero)
-            resumed_step = _saved_step(Path(ckpt_path)) if ckpt_path else None
+            ckpt_path, resumed_step = resume_checkpoint(
+                run_dir, module, bool(cfg.get("resume_fallback")), rank_zero
+            )
         # TensorBoard drops what an interrupted earlier session logged past the resumed step
         purge = {} if resumed_step is None else {"purge_step": resumed_step}
         logger = RunLogger(
@@ -176,22 +182,25 @@ def remove_partial_writes(directory: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def resume_checkpoint(run_dir: Path, module: Any, fallback: bool, rank_zero: bool = True) -> str | None:
-    """The checkpoint that `resume=run_dir` continues from (see `choose_resume_checkpoint`);
-    None, with a warning, when the run was stopped before its first checkpoint. A last.ckpt
+def resume_checkpoint(
+    run_dir: Path, module: Any, fallback: bool, rank_zero: bool = True
+) -> tuple[str | None, int | None]:
+    """The checkpoint that `resume=run_dir` continues from and its step (see
+    `choose_resume_checkpoint`); (None, None), with a warning, when the run was stopped before
+    its first checkpoint. A last.ckpt
     passed over by the fallback is renamed to last.ckpt.bad, so that it never becomes the
     previous.ckpt of a later save."""
-    from motion_rvq.checkpointing import choose_resume_checkpoint
+    from motion_rvq.checkpointing import pick_resume_checkpoint
 
     log = logging.getLogger(__name__)
     directory = run_dir / "checkpoints"
-    path, rejected = choose_resume_checkpoint(directory, module, fallback=fallback)
+    path, step, rejected = pick_resume_checkpoint(directory, module, fallback=fallback)
     if path is None:
         log.warning(
             "resume: %s holds no checkpoint yet (stopped before the first one); training from step 0",
             directory,
         )
-        return None
+        return None, None
     for problem in rejected:
         log.warning("resume_fallback: passed over %s", problem)
     last = directory / "last.ckpt"
@@ -199,7 +208,7 @@ def resume_checkpoint(run_dir: Path, module: Any, fallback: bool, rank_zero: boo
         os.replace(last, last.with_name("last.ckpt.bad"))
     if rejected:
         log.warning("resume_fallback: resuming from %s", path)
-    return str(path)
+    return str(path), step
 
 
 class LaunchedRanks:
@@ -326,9 +335,9 @@ def report_failure(command: str, error: BaseException, run_dir: Path, traceback_
 def _saved_step(path: Path) -> int:
     """The step of a saved checkpoint: after a spawn-launched fit (ddp_spawn) the main process's
     trainer has the trained weights back but not the loop's progress."""
-    from motion_rvq.checkpointing import load_checkpoint
+    from motion_rvq.checkpointing import checkpoint_step, load_checkpoint
 
-    return int(load_checkpoint(path)["global_step"]) if path.is_file() else 0
+    return checkpoint_step(load_checkpoint(path)) if path.is_file() else 0
 
 
 def _validated_at(trainer: Any, step: int) -> bool:
