@@ -9,6 +9,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from motion_rvq import resolvers as _resolvers  # noqa: F401  (the configs' resolvers)
+
 __version__ = "0.1.0"
 
 _LAZY = {

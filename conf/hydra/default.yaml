@@ -1,6 +1,6 @@
 run:
   # a resumed run continues in its own directory
-  dir: ${oc.select:resume,outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
+  dir: ${mrvq.unless_null:${resume},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
 sweep:
   dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
   subdir: ${hydra.job.num}
