@@ -1,7 +1,8 @@
 # motion-rvq-eval ckpt_path=P: the MPJPE protocol of shared/spec/humanml3d.md on one split, with the
-# checkpoint's model and normalisation statistics. Pass the checkpoint's data: data=humanml3d, ...
+# checkpoint's model and normalisation statistics, on the data it was trained on (the data of its
+# run's config.yaml; data.key=value overrides apply on top). data=NAME evaluates on other data.
 defaults:
-  - data: demo
+  - data: demo      # used only when data= is given, or when the checkpoint has no run config.yaml
   - paths: default
   - hydra: default
   - _self_

@@ -1,7 +1,8 @@
 # motion-rvq-tokenize ckpt_path=P out_dir=O: the tokens of every motion of a split, whole, normalised
-# with the checkpoint's statistics. Pass the data to tokenize: data=humanml3d, data.data_dir=...
+# with the checkpoint's statistics, of the data it was trained on (the data of its run's config.yaml;
+# data.key=value overrides apply on top). data=NAME (and data.data_dir=...) tokenizes other data.
 defaults:
-  - data: demo
+  - data: demo      # used only when data= is given, or when the checkpoint has no run config.yaml
   - paths: default
   - hydra: default
   - _self_

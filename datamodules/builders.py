@@ -23,7 +23,8 @@ data_dir/builder.json                the manifest, written last
 Caching: the manifest records the builder's name and version, its parameters, a fingerprint
 of its source data and one of the code that turns it into features (this module, the
 builder's module and `motion_rvq.features`). A call whose manifest matches and whose files
-all exist returns at once; anything else rebuilds. A build writes into a temporary sibling
+all exist returns at once; anything else rebuilds. A build logs one line saying where it builds and why (first use, an empty directory, or
+something changed). A build writes into a temporary sibling
 directory (`.<name>.tmp-*`) and is swapped in by rename, so an interrupted build never leaves
 a directory that passes as complete, and it runs under an exclusive `fcntl.flock` on the
 sibling `.<name>.lock`, so concurrent builders (DDP ranks, sweep jobs) wait for one another
@@ -36,6 +37,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -47,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from datamodules.io import save_json_atomic, save_npy_atomic, save_text_atomic
+from datamodules.names import name_problem
 from datamodules.stats import compute_mean_std
 from motion_rvq.features import joints_to_features, normalize_motion_positions
 
@@ -61,6 +64,8 @@ FEATURES_DIR = "new_joint_vecs"
 JOINTS_DIR = "new_joints"
 _FINGERPRINTED_KEYS = ("builder", "version", "params", "source_fingerprint", "code_fingerprint")
 _MKDTEMP_RANDOM_CHARS = 8  # tempfile.mkdtemp names are the prefix and 8 random characters
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,9 @@ class MotionSet:
         if not self.splits["train"]:
             raise ValueError("splits: the train split is empty; Mean/Std are computed from it")
         listed = [name for split in SPLITS for name in self.splits[split]]
+        unsafe = [name for name in listed if name_problem(name) is not None]
+        if unsafe:
+            raise ValueError(f"splits: motion names must be plain file names, got {unsafe[:5]}")
         if len(listed) != len(set(listed)):
             raise ValueError("splits: a motion name appears more than once across train/val/test")
         if set(listed) != set(self.joints):
@@ -143,6 +151,7 @@ def build_cached(
             return data_dir
         _refuse_foreign_directory(data_dir)
         _remove_leftovers(data_dir)
+        log.info("building the %s data in %s (%s)", builder, data_dir, _why_building(data_dir))
         staging = Path(tempfile.mkdtemp(prefix=f".{data_dir.name}.tmp-", dir=data_dir.parent))
         try:
             summary = write_motion_set(staging, make())
@@ -216,6 +225,8 @@ def is_complete(data_dir: str | os.PathLike, expected: Mapping[str, Any]) -> boo
         names = [n for split in SPLITS for n in _read_names(data_dir / f"{split}.txt")]
         if len(names) != manifest.get("summary", {}).get("motions"):
             return False
+        if any(name_problem(n) is not None for n in names):  # edited split files: rebuild them
+            return False
     except OSError:
         return False
     required = [data_dir / "Mean.npy", data_dir / "Std.npy"]
@@ -248,6 +259,15 @@ def _refuse_foreign_directory(data_dir: Path) -> None:
             "builder, so it is left alone. Point data.data_dir at an empty or new directory, or "
             "remove this one to have it built."
         )
+
+
+def _why_building(data_dir: Path) -> str:
+    """Why a build runs: for the log line that says where the data goes."""
+    if not data_dir.exists():
+        return "first use"
+    if read_manifest(data_dir) is None:
+        return "the directory is empty"
+    return "its source data, parameters or builder code changed, or files are missing"
 
 
 def _remove_leftovers(data_dir: Path) -> None:

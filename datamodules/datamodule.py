@@ -13,6 +13,10 @@ Lengths (frames T of a file): motions with T < `min_length` are left out (counte
 for HumanML3D), as are motions with T > `drop_longer_than`; the literature keeps 40 <= T < 200 and
 crops to 196 frames, hence the defaults min_length=40, drop_longer_than=199, max_length=196.
 
+Motion names in split files must be plain file names (`datamodules.names`): a line such as
+`../../x` or `/abs/x` is an error naming the split file and line, whatever `on_bad_file` says, and
+every split that setup needs is checked before any motion is read or Mean/Std written.
+
 Every random choice comes from (seed, epoch, index), never from global RNG state: the same seed gives
 the same batches with any number of workers, and a run resumed mid-epoch (state_dict /
 load_state_dict) sees exactly the batches that the interrupted run had not consumed.
@@ -50,6 +54,7 @@ from datamodules.dataset import (
     scan_split,
 )
 from datamodules.io import save_npy_atomic
+from datamodules.names import name_problem
 from datamodules.samplers import (
     EpochRandomSampler,
     LengthBucketBatchSampler,
@@ -65,6 +70,7 @@ MODES = ("window", "motion")
 SHORT_WINDOWS = ("pad", "drop")
 BAD_FILE_POLICIES = ("error", "skip")
 BUCKET_BATCHES = 100  # mode="motion": sort by length within chunks of this many batches
+MAX_AUTO_WORKERS = 4  # num_workers="auto" uses at most this many loader processes
 _ROLES = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
 
 
@@ -81,6 +87,20 @@ class _RawSplit:
     bad: int
     files: list[MotionFile]
     features: Features
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, e.g. a SLURM or container limit)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def default_num_workers(limit: int = MAX_AUTO_WORKERS) -> int:
+    """Loader workers for num_workers="auto": one CPU left for the training process, at most
+    `limit` (4 keep the loaders far ahead of a training step), 0 on a single CPU."""
+    return max(0, min(limit, available_cpus() - 1))
 
 
 def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
@@ -107,7 +127,8 @@ class MotionDataModule(LightningDataModule):
     `builder` ("demo" | "synthetic") makes `prepare_data` create the directory through
     `datamodules.builders.build(builder, data_dir, **builder_kwargs)`. `drop_last` (default:
     True for windows, False for whole motions, so the bucketed epoch holds every motion) drops
-    the last partial training batch.
+    the last partial training batch. `num_workers="auto"`: `default_num_workers()`, what the
+    machine has.
     See the module docstring for modes, length filters and determinism.
     """
 
@@ -115,7 +136,7 @@ class MotionDataModule(LightningDataModule):
         self,
         data_dir: str | os.PathLike,
         batch_size: int = 64,
-        num_workers: int = 0,
+        num_workers: int | str = 0,
         mode: str = "window",
         window_length: int = 64,
         min_length: int = 40,
@@ -137,6 +158,10 @@ class MotionDataModule(LightningDataModule):
         fps: float = 20.0,
     ) -> None:
         super().__init__()
+        if num_workers == "auto":
+            num_workers = default_num_workers()
+        elif isinstance(num_workers, str):
+            raise MotionDataError(f"data.num_workers={num_workers!r}: expected an integer >= 0 or 'auto'")
         for key, minimum in (("batch_size", 1), ("num_workers", 0), ("window_length", 1), ("min_length", 1),
                              ("pad_multiple", 1), ("seed", 0)):  # fmt: skip
             _check_int(key, locals()[key], minimum)
@@ -147,7 +172,7 @@ class MotionDataModule(LightningDataModule):
         _check_choice("short_windows", short_windows, SHORT_WINDOWS)
         _check_choice("on_bad_file", on_bad_file, BAD_FILE_POLICIES)
         for key, name in (("train_split", train_split), ("val_split", val_split), ("test_split", test_split)):
-            if not isinstance(name, str) or not name or "/" in name:
+            if not isinstance(name, str) or name_problem(name) is not None:
                 raise MotionDataError(
                     f"data.{key}={name!r}: expected a split name such as 'train' (DATA_DIR/<name>.txt)"
                 )
@@ -242,6 +267,11 @@ class MotionDataModule(LightningDataModule):
         if not roles:
             return
         self._check_data_dir()
+        stats_missing = self._mean is None and not all(
+            (self.data_dir / f).is_file() for f in (MEAN_FILE, STD_FILE)
+        )
+        for role in dict.fromkeys([*roles, "train"] if stats_missing else roles):
+            self._scan(role)  # every split's names checked before any file is read or written
         self._check_given_dim()
         skipped: list[tuple[Path, str]] = []
         raw = self._load_stats(skipped) if self._mean is None else {}

@@ -30,6 +30,8 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from datamodules.names import name_problem
+
 MOTION_DIR = "new_joint_vecs"
 MEAN_FILE, STD_FILE = "Mean.npy", "Std.npy"
 
@@ -92,20 +94,40 @@ class SplitScan:
     problems: list[tuple[Path, str]] = field(default_factory=list)
 
 
+def check_motion_name(name: str, where: str) -> str:
+    """`name` if it is a plain file name, else a MotionDataError naming `where` it came from."""
+    problem = name_problem(name)
+    if problem is not None:
+        raise MotionDataError(
+            f"{where}: motion name {_clip(repr(name))} is not a plain file name ({problem}): expected a "
+            f"name such as 000001 (the file {MOTION_DIR}/<name>.npy), never a path"
+        )
+    return name
+
+
 def motion_path(data_dir: Path, name: str) -> Path:
-    return data_dir / MOTION_DIR / f"{name}.npy"
+    """DATA_DIR/new_joint_vecs/<name>.npy, for a plain file name only (MotionDataError otherwise)."""
+    return data_dir / MOTION_DIR / f"{check_motion_name(name, 'motion_path')}.npy"
 
 
 def read_split(data_dir: Path, split: str) -> list[str]:
-    """The motion names listed in DATA_DIR/<split>.txt (blank lines ignored, a trailing .npy tolerated)."""
+    """The motion names listed in DATA_DIR/<split>.txt (blank lines ignored, a trailing .npy tolerated).
+
+    Every name must be a plain file name (`name_problem`): a line such as `../../elsewhere/x` or
+    `/abs/x` is a MotionDataError naming the split file, the line and the name, whatever
+    `on_bad_file` says, since reading or writing it would leave the data directory.
+    """
     path = data_dir / f"{split}.txt"
     if not path.is_file():
         raise MotionDataError(
             f"split file {path} not found: expected one motion name per line "
             f"(HumanML3D layout: DATA_DIR/train.txt, val.txt, test.txt)"
         )
-    names = [line.strip().removesuffix(".npy") for line in path.read_text().splitlines()]
-    names = [name for name in names if name]
+    names = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if line.strip():
+            name = line.strip().removesuffix(".npy")
+            names.append(check_motion_name(name, f"split file {path}, line {number}"))
     if not names:
         raise MotionDataError(f"split file {path} lists no motions: expected one motion name per line")
     return names
@@ -539,8 +561,9 @@ class MotionDataset(Dataset):
 
 
 def format_problems(problems: Sequence[tuple[Path, str]], root: Path, limit: int = 50) -> str:
-    """One line per problem, paths relative to `root`."""
-    lines = [f"  {os.path.relpath(path, root)}: {reason}" for path, reason in problems[:limit]]
+    """One line per problem, paths relative to `root`, each ended by ";" (the last by "."), so
+    that the clauses stay apart when a one-line error report joins the lines."""
+    lines = [f"  {os.path.relpath(path, root)}: {reason.rstrip('.;')}" for path, reason in problems[:limit]]
     if len(problems) > limit:
         lines.append(f"  ... and {len(problems) - limit} more")
-    return "\n".join(lines)
+    return ";\n".join(lines) + "." if lines else ""

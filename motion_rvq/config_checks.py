@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,7 @@ TOP_LEVEL = (
     "ckpt_path",
     "resume",
     "resume_fallback",
+    "eval_train_split",
 )
 LOSS_KEYS = ("global_weight", "vel_weight", "commit_weight")
 OPTIM_KEYS = (
@@ -116,6 +118,8 @@ def validate_config(cfg: DictConfig) -> None:
         _fail("seed", cfg.get("seed"), "expected an integer >= 0")
     if cfg.get("resume_fallback") not in (None, True, False):
         _fail("resume_fallback", cfg.get("resume_fallback"), "expected true or false")
+    if cfg.get("eval_train_split") not in (None, True, False):
+        _fail("eval_train_split", cfg.get("eval_train_split"), "expected true or false")
     data = _section(cfg, "data")
     _check_model(_section(cfg, "model"), data)
     _check_loss(_section(cfg, "loss"))
@@ -247,6 +251,12 @@ def _check_callbacks(callbacks: dict[str, Any]) -> None:
         )
 
 
+def check_data(cfg: DictConfig) -> None:
+    """ConfigError (one line) for the first problem of `cfg.data` alone: its keys, its values
+    (the datamodule's own checks) and its data_dir; for the commands that only read data."""
+    _check_data(_section(cfg, "data"), cfg)
+
+
 def _check_data(data: dict[str, Any], cfg: DictConfig) -> None:
     from hydra.utils import get_class
 
@@ -287,10 +297,11 @@ def _check_data_dir(data: dict[str, Any], cfg: DictConfig) -> None:
         _fail("data.data_dir", str(data_dir), "expected a directory, found a file")
     if data.get("builder"):
         cache = OmegaConf.select(cfg, "paths.data_dir", default=None)
+        where = Path(os.path.abspath(data_dir))  # '..' resolved: a path cannot climb out of the cache
         inside_cache = (
-            cache is not None and Path(str(cache)).expanduser().absolute() in data_dir.absolute().parents
+            cache is not None and Path(os.path.abspath(Path(str(cache)).expanduser())) in where.parents
         )
-        if inside_cache or data_dir.absolute().parent.is_dir():
+        if inside_cache or where.parent.is_dir():
             return
         _fail(
             "data.data_dir",

@@ -19,6 +19,11 @@ its variance comes from the evaluation loader's random crops. Here:
 The half-width is 1.96 * std / sqrt(repeats) over the repeats' MPJPEs (std with ddof=0, as those
 evaluators compute it). Depth, code statistics and feature errors come from the first repeat.
 
+The data. `motion-rvq-eval ckpt_path=P` evaluates on the data P was trained on: the `data` of
+its run's config.yaml (beside the checkpoint or one level up), with any `data.key=value` of the
+command line on top; `data=NAME` on the command line chooses other data. Without a run config
+it falls back to data=demo and says so. eval.json and the summary line name the data and split.
+
 Writes `eval.json` (atomically) in the run dir and prints one summary line.
 """
 
@@ -27,6 +32,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +40,7 @@ from typing import Any
 import hydra
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from motion_rvq.train import CONFIG_DIR
 
@@ -65,12 +71,77 @@ def resolve_device(name: str) -> torch.device:
 
 
 def make_datamodule(cfg: DictConfig) -> Any:
-    """The configured MotionDataModule, its directory built when it has a builder."""
+    """The configured MotionDataModule, its directory built when it has a builder.
+
+    `cfg.data` is checked first (config_checks.check_data): a data_dir whose parent does not
+    exist is one ConfigError naming data.data_dir, before anything is built.
+    """
     from hydra.utils import instantiate
 
+    from motion_rvq.config_checks import check_data
+
+    check_data(cfg)
     dm = instantiate(cfg.data, _convert_="all")
     dm.prepare_data()
     return dm
+
+
+@dataclass(frozen=True)
+class DataChoice:
+    """Which data a command reads (`name`: demo, synthetic, humanml3d, ...) and how it was chosen."""
+
+    name: str
+    source: str
+
+
+def override_keys(overrides: Sequence[str]) -> list[str]:
+    """The config keys that command-line overrides set (`+`, `++`, `~` dropped), hydra.* left out."""
+    keys = [item.split("=", 1)[0].lstrip("+~") for item in overrides]
+    return [key for key in keys if not key.startswith("hydra.")]
+
+
+def choose_data(
+    cfg: DictConfig, tokenizer: Any, overrides: Sequence[str] | None, choice: str | None = None
+) -> tuple[DictConfig, DataChoice]:
+    """The config whose `data` an eval or tokenize run reads, and which data that is.
+
+    `overrides` are the command line's (Hydra's task overrides). With `data=NAME` among them, or
+    None (an in-process caller composed the config it means), `cfg.data` as it is. Otherwise the
+    data the checkpoint was trained on: the `data` of its run's config.yaml (`find_run_config`),
+    with the command line's `data.key=value` settings on top. Without a run config, `cfg.data`
+    (eval.yaml's default, data=demo) and a warning that says so. `choice`: the data group option
+    Hydra composed (its runtime choice), for the name.
+    """
+    import logging
+
+    from motion_rvq.inference import find_run_config
+
+    keys = None if overrides is None else override_keys(overrides)
+    own_name = choice or str(cfg.data.get("builder") or Path(str(cfg.data.get("data_dir", "?"))).name)
+    if keys is None or "data" in keys:
+        return cfg, DataChoice(own_name, "as given" if keys is None else "data= on the command line")
+    run = find_run_config(tokenizer)
+    if run is None:
+        logging.getLogger(__name__).warning(
+            "no config.yaml of the training run beside %s (or one level up): reading data=%s, the "
+            "default; pass data=... for the data the checkpoint was trained on",
+            tokenizer.ckpt_path,
+            own_name,
+        )
+        return cfg, DataChoice(own_name, "the default: no run config.yaml found beside the checkpoint")
+    data = OmegaConf.create(OmegaConf.to_container(run.config.data, resolve=True))
+    for key in keys:
+        if key.startswith("data."):
+            OmegaConf.update(data, key[len("data.") :], OmegaConf.select(cfg, key), force_add=True)
+    chosen = cfg.copy()
+    with open_dict(chosen):
+        chosen.data = data
+    return chosen, DataChoice(run.data_name, f"the checkpoint's training data, from {run.path}")
+
+
+def describe_data(name: str, data_dir: str | Path, source: str, split: str) -> str:
+    """'data=synthetic (/abs/dir; the checkpoint's training data, from ...), test split', for output lines."""
+    return f"data={name} ({data_dir}; {source}), {split} split"
 
 
 @dataclass
@@ -277,13 +348,23 @@ def evaluate_motions(
     }
 
 
-def run_eval(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
-    """Evaluate as `cfg` says; writes and returns eval.json's contents."""
+def run_eval(
+    cfg: DictConfig,
+    run_dir: str | Path,
+    overrides: Sequence[str] | None = None,
+    data_choice: str | None = None,
+) -> dict[str, Any]:
+    """Evaluate as `cfg` says; writes and returns eval.json's contents.
+
+    `overrides`: the command line's; without `data=` among them the checkpoint's own training
+    data is evaluated (`choose_data`). None: `cfg.data` as composed.
+    """
     from datamodules.io import save_json_atomic
     from motion_rvq.inference import load_tokenizer
 
     ckpt_path = require(cfg, "ckpt_path", "PATH/TO/last.ckpt", "motion-rvq-eval")
     tokenizer = load_tokenizer(ckpt_path, map_location=resolve_device(str(cfg.get("device", "auto"))))
+    cfg, data = choose_data(cfg, tokenizer, overrides, data_choice)
     dm = make_datamodule(cfg)
     split = read_eval_split(dm, str(cfg.split))
     if dm.feature_dim != tokenizer.feature_dim:
@@ -303,6 +384,8 @@ def run_eval(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     result.update(
         split=str(cfg.split),
         split_file=split.split,
+        data=data.name,
+        data_source=data.source,
         data_dir=str(dm.data_dir),
         ckpt_path=str(ckpt_path),
         normalization="checkpoint",
@@ -321,7 +404,8 @@ def fail(command: str, error: Exception, run_dir: Path) -> None:
 
 def _summary(result: dict[str, Any], run_dir: Path) -> str:
     return (
-        f"motion-rvq-eval: {result['split']} split, {result['num_motions']} motions, {result['num_frames']} "
+        f"motion-rvq-eval: {describe_data(result['data'], result['data_dir'], result['data_source'], result['split'])}: "
+        f"{result['num_motions']} motions, {result['num_frames']} "
         f"frames: MPJPE {result['mpjpe_mm']:.2f} mm (+/- {result['mpjpe_mm_ci95']:.2f}, {result['repeats']} "
         f"repeats, crop={result['crop']}), by depth "
         + " ".join(f"{v:.1f}" for v in result["mpjpe_mm_by_depth"])
@@ -336,9 +420,10 @@ def main(cfg: DictConfig) -> float | None:
     from motion_rvq.train import quiet_lightning_tips
 
     quiet_lightning_tips()
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
     try:
-        result = run_eval(cfg, run_dir)
+        result = run_eval(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.runtime.choices.get("data"))
     except Exception as e:
         fail("motion-rvq-eval", e, run_dir)
     print(_summary(result, run_dir))

@@ -1,12 +1,15 @@
 """A trained checkpoint as a tokenizer: raw motion features in, tokens out, and back.
 
 ```python
-from motion_rvq.inference import load_tokenizer, tokens_to_features, tokens_to_joints
+from motion_rvq.inference import load_tokenizer
 tok = load_tokenizer("outputs/.../checkpoints/last.ckpt")
 tokens = tok.encode(features)                  # raw (T, D) -> (num_quantizers, ceil(T / ratio)) long
-recon = tok.decode(tokens[:3])                 # the first 3 layers -> raw (n * ratio, D)
-joints = tokens_to_joints(tok, tokens, length=T)   # -> (T, J, 3) metres
+recon = tok.decode(tokens[:3])                 # the first 3 layers -> raw (n * ratio, D) tensor
+feats = tok.tokens_to_features(tokens, length=T)   # -> raw (T, D) float32 numpy
+joints = tok.tokens_to_joints(tokens, length=T)    # -> (T, J, 3) metres
 ```
+
+(`tokens_to_features(tok, tokens)` and `tokens_to_joints(tok, tokens)` are the same as functions.)
 
 Everything comes from the checkpoint alone (its hyper_parameters and state_dict, read with
 `weights_only=True`): the model's config and the normalisation statistics it was trained with.
@@ -18,10 +21,14 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import yaml
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 from torch import Tensor
 
 from motion_rvq.checkpointing import CheckpointError, load_checkpoint
@@ -29,6 +36,7 @@ from motion_rvq.features import recover_joints
 from motion_rvq.model import RVQVAE
 
 MODEL_PREFIX = "model."
+RUN_CONFIG = "config.yaml"  # what motion-rvq-train saves in its run directory
 STAT_KEYS = ("mean", "std")
 
 
@@ -124,6 +132,18 @@ class Tokenizer:
         recon, _, _ = self.model(self._motion(features))
         return self.denormalize(recon[0].T)
 
+    # ------------------------------------------------------------------ the way back
+    def tokens_to_features(self, tokens: Any, length: int | None = None) -> np.ndarray:
+        """Tokens (k, n) of the first k layers -> raw features (n * ratio, D) float32 numpy, cropped
+        to `length` frames if given (a motion of T frames: length=T)."""
+        features = self.decode(tokens).cpu().numpy()
+        return features if length is None else features[: int(length)]
+
+    def tokens_to_joints(self, tokens: Any, length: int | None = None) -> np.ndarray:
+        """Tokens (k, n) -> joint positions (T, J, 3) metres, T = length or n * ratio; the skeleton
+        from D (263: SMPL-22, 251: KIT-21), through `recover_joints`."""
+        return recover_joints(self.tokens_to_features(tokens, length))
+
 
 # --------------------------------------------------------------------------- loading
 def _hyper_parameters(checkpoint: dict[str, Any], path: str) -> dict[str, Any]:
@@ -183,6 +203,47 @@ def load_tokenizer(ckpt_path: str | os.PathLike, map_location: Any = "cpu") -> T
     return Tokenizer(model=model, mean=mean, std=std, config=hp, ckpt_path=path)
 
 
+# --------------------------------------------------------------------------- where it came from
+@dataclass(frozen=True)
+class RunConfig:
+    """The saved config of the training run that wrote a checkpoint (motion-rvq-train's config.yaml)."""
+
+    path: Path
+    config: DictConfig
+
+    @property
+    def data_name(self) -> str:
+        """The run's data group option (demo, synthetic, humanml3d, ...), as Hydra recorded it; else
+        the data's builder or directory name."""
+        hydra_yaml = self.path.parent / ".hydra" / "hydra.yaml"
+        try:
+            choice = OmegaConf.select(OmegaConf.load(hydra_yaml), "hydra.runtime.choices.data")
+        except (OSError, ValueError, yaml.YAMLError, OmegaConfBaseException):
+            choice = None
+        data = self.config.data
+        return str(choice or data.get("builder") or Path(str(data.get("data_dir", "?"))).name)
+
+
+def find_run_config(tokenizer: Tokenizer) -> RunConfig | None:
+    """The config.yaml of the run that trained `tokenizer`: beside its checkpoint or one level up
+    (RUN_DIR/checkpoints/last.ckpt), and only one whose model config is the checkpoint's (a
+    config.yaml of another run is not taken for it). None when there is none."""
+    ckpt = Path(tokenizer.ckpt_path).absolute()
+    model = tokenizer.config.get("model") or {}
+    for directory in (ckpt.parent, ckpt.parent.parent):
+        path = directory / RUN_CONFIG
+        try:
+            saved = OmegaConf.load(path) if path.is_file() else None
+        except (OSError, ValueError, yaml.YAMLError, OmegaConfBaseException):
+            saved = None
+        if not isinstance(saved, DictConfig) or not isinstance(saved.get("data"), DictConfig):
+            continue
+        saved_model = OmegaConf.to_container(saved.get("model") or OmegaConf.create(), resolve=True)
+        if {k: v for k, v in saved_model.items() if k in model} == model and set(model) <= set(saved_model):
+            return RunConfig(path, saved)
+    return None
+
+
 # --------------------------------------------------------------------------- the way back
 def load_tokens(path: str | os.PathLike) -> np.ndarray:
     """A tokens file of motion-rvq-tokenize: (num_quantizers, n) int16, never unpickled."""
@@ -190,11 +251,10 @@ def load_tokens(path: str | os.PathLike) -> np.ndarray:
 
 
 def tokens_to_features(tokenizer: Tokenizer, tokens: Any, length: int | None = None) -> np.ndarray:
-    """Tokens (k, n) -> raw features (n * ratio, D) float32 numpy, cropped to `length` frames if given."""
-    features = tokenizer.decode(tokens).cpu().numpy()
-    return features if length is None else features[: int(length)]
+    """`tokenizer.tokens_to_features(tokens, length)`, as a function."""
+    return tokenizer.tokens_to_features(tokens, length)
 
 
 def tokens_to_joints(tokenizer: Tokenizer, tokens: Any, length: int | None = None) -> np.ndarray:
-    """Tokens (k, n) -> joint positions (T, J, 3), T = length or n * ratio (via `recover_joints`)."""
-    return recover_joints(tokens_to_features(tokenizer, tokens, length))  # skeleton from D
+    """`tokenizer.tokens_to_joints(tokens, length)`, as a function."""
+    return tokenizer.tokens_to_joints(tokens, length)

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from datamodules.names import name_problem
+
 FEATURE_DIMS = {263: "HumanML3D (smpl22)", 251: "KIT-ML (kit21)"}
 JOINT_COUNTS = {22: "smpl22", 21: "kit21"}
 
@@ -143,6 +145,12 @@ def gather_motions(args: argparse.Namespace) -> tuple[list[np.ndarray], list[str
         path, label = args.features, f"--features {args.features}"
         features = check_features(load_array(path, "--features"), label)
     else:
+        problem = name_problem(args.name)
+        if problem is not None:
+            raise RenderInputError(
+                f"--name {args.name!r}: not a plain motion name ({problem}): expected the name of a file in "
+                "DATA_DIR/new_joint_vecs/ such as 000001, never a path; nothing was read"
+            )
         path = Path(args.data_dir) / "new_joint_vecs" / f"{args.name}.npy"
         label = f"--data-dir/--name motion {path}"
         if not Path(args.data_dir).is_dir():

@@ -9,17 +9,23 @@ config, num_quantizers, num_embeddings, downsampling_ratio, fps. Every file is w
 The way back (motion_rvq.inference):
 
 ```python
-from motion_rvq.inference import load_tokenizer, load_tokens, tokens_to_features, tokens_to_joints
+from motion_rvq.inference import load_tokenizer, load_tokens
 tok = load_tokenizer(index["ckpt_path"])
 tokens = load_tokens(f"{O}/{name}.npy")                      # (num_quantizers, n) int16
-features = tokens_to_features(tok, tokens, length=T)         # raw (T, D); tokens[:k] for coarser motion
-joints = tokens_to_joints(tok, tokens, length=T)             # (T, J, 3) metres
+features = tok.tokens_to_features(tokens, length=T)          # raw (T, D); tokens[:k] for coarser motion
+joints = tok.tokens_to_joints(tokens, length=T)              # (T, J, 3) metres
 ```
+
+The data is the checkpoint's own training data unless `data=NAME` is given (as for
+motion-rvq-eval). Motion names are plain file names (a split file line `../x` or `/abs/x` is an
+error naming the file and line), and every output path is checked to stay inside out_dir and to
+be none of the motion files read, all before the first file is written.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +33,16 @@ import hydra
 import numpy as np
 from omegaconf import DictConfig
 
-from motion_rvq.eval import SPLITS, EvalConfigError, fail, make_datamodule, require, resolve_device
+from motion_rvq.eval import (
+    SPLITS,
+    EvalConfigError,
+    choose_data,
+    describe_data,
+    fail,
+    make_datamodule,
+    require,
+    resolve_device,
+)
 from motion_rvq.train import CONFIG_DIR
 
 INDEX_FILE = "index.json"
@@ -48,8 +63,37 @@ def tokenize_motion(tokenizer: Any, features: np.ndarray) -> np.ndarray:
     return tokenizer.encode(features).cpu().numpy().astype(TOKEN_DTYPE)
 
 
-def run_tokenize(cfg: DictConfig) -> dict[str, Any]:
-    """Tokenize as `cfg` says; returns index.json's contents."""
+def output_paths(out_dir: Path, names: Sequence[str], sources: Sequence[Path]) -> list[Path]:
+    """OUT_DIR/<name>.npy for each (plain) name, each checked to resolve inside `out_dir` and onto
+    none of the `sources` (the motion files read): an EvalConfigError naming out_dir otherwise,
+    before anything is written."""
+    from datamodules.names import inside
+
+    paths = [out_dir / f"{name}.npy" for name in names]
+    read = {source.resolve() for source in sources}
+    for path in [*paths, out_dir / INDEX_FILE]:
+        if not inside(path, out_dir):
+            raise EvalConfigError(
+                f"out_dir={out_dir}: {path} resolves to {path.resolve()}, outside out_dir (a symbolic link?); "
+                "nothing was written: choose another out_dir"
+            )
+        if path.resolve() in read:
+            raise EvalConfigError(
+                f"out_dir={out_dir}: {path} is the motion file it would be computed from (out_dir is the "
+                "data's new_joint_vecs?); nothing was written: choose another out_dir"
+            )
+    return paths
+
+
+def run_tokenize(
+    cfg: DictConfig, overrides: Sequence[str] | None = None, data_choice: str | None = None
+) -> dict[str, Any]:
+    """Tokenize as `cfg` says; returns index.json's contents.
+
+    `overrides`: the command line's; without `data=` among them the checkpoint's own training
+    data is tokenized (`motion_rvq.eval.choose_data`). None: `cfg.data` as composed. Every name
+    of the split files and every output path is checked before the first file is read or written.
+    """
     from datamodules.dataset import BadMotionFile, MotionDataError, motion_path, read_motion, read_split
     from datamodules.io import save_json_atomic, save_npy_atomic
     from motion_rvq.inference import load_tokenizer
@@ -62,33 +106,37 @@ def run_tokenize(cfg: DictConfig) -> dict[str, Any]:
         raise EvalConfigError(
             f"checkpoint {ckpt_path} has {tokenizer.num_embeddings} codes per layer: more than int16 tokens hold"
         )
+    cfg, data = choose_data(cfg, tokenizer, overrides, data_choice)
     dm = make_datamodule(cfg)
+    listed = [(dm.splits[role], name) for role in roles for name in read_split(dm.data_dir, dm.splits[role])]
+    sources = [motion_path(dm.data_dir, name) for _, name in listed]
+    targets = output_paths(out_dir, [name for _, name in listed], sources)
     names, splits, lengths, token_lengths = [], [], [], []
-    for role in roles:
-        for name in read_split(dm.data_dir, dm.splits[role]):
-            path = motion_path(dm.data_dir, name)
-            try:
-                features = np.asarray(read_motion(path), dtype=np.float32)
-            except (BadMotionFile, FileNotFoundError) as e:
-                reason = getattr(e, "reason", None) or str(e)
-                raise MotionDataError(f"motion file {path} cannot be read: {reason}") from None
-            if features.ndim != 2 or features.shape[1] != tokenizer.feature_dim or len(features) < 1:
-                raise MotionDataError(
-                    f"motion file {path} has shape {features.shape}: expected (T, {tokenizer.feature_dim}) "
-                    f"as the checkpoint {ckpt_path} was trained on"
-                )
-            tokens = tokenize_motion(tokenizer, features)
-            save_npy_atomic(out_dir / f"{name}.npy", tokens)
-            names.append(name)
-            splits.append(dm.splits[role])
-            lengths.append(len(features))
-            token_lengths.append(int(tokens.shape[1]))
+    for (split, name), path, target in zip(listed, sources, targets, strict=True):
+        try:
+            features = np.asarray(read_motion(path), dtype=np.float32)
+        except (BadMotionFile, FileNotFoundError) as e:
+            reason = getattr(e, "reason", None) or str(e)
+            raise MotionDataError(f"motion file {path} cannot be read: {reason}") from None
+        if features.ndim != 2 or features.shape[1] != tokenizer.feature_dim or len(features) < 1:
+            raise MotionDataError(
+                f"motion file {path} has shape {features.shape}: expected (T, {tokenizer.feature_dim}) "
+                f"as the checkpoint {ckpt_path} was trained on"
+            )
+        tokens = tokenize_motion(tokenizer, features)
+        save_npy_atomic(target, tokens)
+        names.append(name)
+        splits.append(split)
+        lengths.append(len(features))
+        token_lengths.append(int(tokens.shape[1]))
     index = {
         "names": names,
         "splits": splits,
         "lengths": lengths,
         "token_lengths": token_lengths,
         "split": str(cfg.split),
+        "data": data.name,
+        "data_source": data.source,
         "data_dir": str(dm.data_dir),
         "ckpt_path": str(ckpt_path),
         "config": tokenizer.config,
@@ -106,13 +154,15 @@ def run_tokenize(cfg: DictConfig) -> dict[str, Any]:
 def main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
     try:
-        index = run_tokenize(cfg)
+        index = run_tokenize(cfg, list(hydra_cfg.overrides.task), hydra_cfg.runtime.choices.get("data"))
     except Exception as e:
         fail("motion-rvq-tokenize", e, run_dir)
+    data = describe_data(index["data"], index["data_dir"], index["data_source"], index["split"])
     print(
-        f"motion-rvq-tokenize: {len(index['names'])} motions ({index['split']}) -> "
+        f"motion-rvq-tokenize: {len(index['names'])} motions of {data} -> "
         f"{Path(str(cfg.out_dir)) / INDEX_FILE}, {index['num_quantizers']} x {index['num_embeddings']} codes"
     )
 

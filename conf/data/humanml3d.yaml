@@ -7,7 +7,7 @@ data_dir: ${paths.data_dir}/HumanML3D
 feature_dim: 263
 fps: 20.0
 batch_size: 256
-num_workers: 4
+num_workers: auto            # min(4, CPUs available - 1): 1 on 2 cores; an integer sets it
 mode: window
 window_length: 64
 short_windows: drop

@@ -8,7 +8,7 @@ data_dir: ${paths.data_dir}/KIT-ML
 feature_dim: 251
 fps: 12.5                    # KIT-ML frame rate
 batch_size: 512
-num_workers: 4
+num_workers: auto            # min(4, CPUs available - 1): 1 on 2 cores; an integer sets it
 mode: window
 window_length: 64
 short_windows: drop
