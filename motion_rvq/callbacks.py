@@ -23,7 +23,7 @@ PREVIOUS_CKPT = "previous.ckpt"
 
 
 def scalar_metrics(
-    metrics: dict[str, Any], prefixes: tuple[str, ...] = ("train/", "val/", "lr")
+    metrics: dict[str, Any], prefixes: tuple[str, ...] = ("train/", "val/")
 ) -> dict[str, float]:
     """The scalar entries of a Lightning metrics dict, as plain floats, sorted by name."""
     out = {}
@@ -50,8 +50,8 @@ def write_metrics(
 
 
 class MetricsJson(L.Callback):
-    """Writes `metrics.json` (status "running") after every validation; the entry point writes
-    the final "completed" or "failed" record."""
+    """Writes `metrics.json` (status "running") when training starts (the step it starts from)
+    and after every validation; the entry point writes the final "completed" or "failed" record."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -60,7 +60,11 @@ class MetricsJson(L.Callback):
     def on_train_batch_end(
         self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
-        self.train_metrics = scalar_metrics(trainer.callback_metrics, ("train/", "lr"))
+        self.train_metrics = scalar_metrics(trainer.callback_metrics, ("train/",))
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.is_global_zero:
+            write_metrics(self.path, "running", trainer.global_step, {})
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking or not trainer.is_global_zero:
@@ -69,6 +73,36 @@ class MetricsJson(L.Callback):
 
     def collect(self, trainer: L.Trainer) -> dict[str, Any]:
         return {**self.train_metrics, **scalar_metrics(trainer.callback_metrics, ("val/",))}
+
+
+class ValidateAtEnd(L.Callback):
+    """Validation after the last training step too, inside the training loop, whatever
+    `val_check_interval` says: the run's final figures are those of its final weights, logged
+    at the final step, and the best checkpoint by the monitored metric is chosen among them (a
+    run shorter than `val_check_interval` has one as well).
+
+    Asking the trainer to stop after the last batch is what makes Lightning validate there (as
+    it does for early stopping); the run ends at that step either way.
+    """
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if is_last_batch(trainer, batch_idx):
+            trainer.should_stop = True
+
+
+def is_last_batch(trainer: L.Trainer, batch_idx: int) -> bool:
+    """True at the end of the run's last training batch (`max_steps` reached, or the last batch
+    of the last epoch)."""
+    steps_done = trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps
+    epochs_done = (
+        trainer.max_epochs is not None
+        and trainer.max_epochs > 0
+        and trainer.current_epoch >= trainer.max_epochs - 1
+        and batch_idx + 1 >= trainer.num_training_batches
+    )
+    return steps_done or epochs_done
 
 
 def rng_states() -> dict[str, Any]:
@@ -183,17 +217,11 @@ class LastCheckpoint(L.Callback):
     ) -> None:
         step = trainer.global_step
         periodic = self.every > 0 and step % self.every == 0
-        steps_done = trainer.max_steps > 0 and step >= trainer.max_steps
-        epochs_done = (
-            trainer.max_epochs is not None
-            and trainer.max_epochs > 0
-            and trainer.current_epoch >= trainer.max_epochs - 1
-            and batch_idx + 1 >= trainer.num_training_batches
-        )
+        last = is_last_batch(trainer, batch_idx)
         stop = self._stop_requested(trainer)
-        if periodic or steps_done or epochs_done or stop:
+        if periodic or last or stop:
             self.save(trainer)
-        if stop and not (steps_done or epochs_done):
+        if stop and not last:
             self.stopped_at = step
             raise Preempted(f"SIGTERM: stopped at step {step} with {self.path} written")
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import logging
+import sys
+from pathlib import Path
 from typing import Any
 
 from lightning.pytorch.callbacks.progress import ProgressBar
@@ -9,6 +12,35 @@ from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 
 HP_METRICS = ("val/mpjpe_mm", "val/rec", "val/loss", "val/vel", "val/commit")
+# Config keys that say how a run is run, not what it trains: left out of the HPARAMS table
+# (config.yaml holds them all). A key is left out if it is one of these or lies under one.
+BOOKKEEPING = (
+    "callbacks",
+    "paths",
+    "logger",
+    "hydra",
+    "resume",
+    "resume_fallback",
+    "ckpt_path",
+    "data._target_",
+    "data.data_dir",
+    "data.num_workers",
+    "data.mmap",
+    "data.on_bad_file",
+    "model.compile",
+)
+# The Trainer arguments that change what is trained (the others are plumbing: logging, checks)
+TRAINER_HPARAMS = (
+    "trainer.max_steps",
+    "trainer.max_epochs",
+    "trainer.precision",
+    "trainer.gradient_clip_val",
+    "trainer.accumulate_grad_batches",
+    "trainer.devices",
+    "trainer.num_nodes",
+)
+# The order of the table after the run's own overrides
+SECTIONS = ("model.", "loss.", "optim.", "data.", "seed")
 
 
 def flatten_config(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -27,16 +59,114 @@ def flatten_config(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+def _key(override: str) -> str:
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def _under(key: str, names: tuple[str, ...]) -> bool:
+    return any(key == n or key.startswith(f"{n}.") for n in names)
+
+
+def table_hparams(flat: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """The HPARAMS table's columns, in order: the run's overrides (a sweep job's swept ones
+    first, as `overrides` lists them), then the model, loss, optim and data keys, the seed, the
+    Trainer arguments that change what is trained. Bookkeeping keys (BOOKKEEPING) are left out.
+
+    flat: the flattened config (`flatten_config`); overrides: Hydra's `key=value` strings. An
+    override that names no config value (a config group's choice: `data=synthetic`,
+    `+sweep=depth`) is a column of its own with the value as given."""
+    table: dict[str, Any] = {}
+    for item in overrides:
+        key = _key(item)
+        if item.startswith("~") or _under(key, BOOKKEEPING) or key in table:
+            continue
+        if key in flat:
+            table[key] = flat[key]
+        else:  # a config group's choice: `data=synthetic`, `+sweep=depth`
+            table[key] = item.split("=", 1)[1] if "=" in item else ""
+    for section in SECTIONS:
+        for key, value in flat.items():
+            if (key == section or key.startswith(section)) and not _under(key, BOOKKEEPING):
+                table.setdefault(key, value)
+    for key in TRAINER_HPARAMS:
+        if key in flat:
+            table.setdefault(key, flat[key])
+    return table
+
+
+def swept_overrides(job: list[str], sweep: list[str] | None) -> list[str]:
+    """The overrides of a sweep job that its sweep varies: those of `job` (the job's Hydra
+    overrides) that the sweep's own overrides (`sweep`, the command line's, as the sweep dir's
+    multirun.yaml records them) do not give as they are. Outside a sweep (`sweep` None): none."""
+    if sweep is None:
+        return []
+    given = set(sweep)
+    return [item for item in job if item not in given]
+
+
+def hydra_overrides() -> tuple[list[str], list[str]]:
+    """(the job's overrides, the swept ones among them) of the running Hydra job, ([], []) when
+    Hydra is not running (a test calling `run_training`, a DDP rank started by a launcher)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized():
+        return [], []
+    hydra_cfg = HydraConfig.get()
+    job = [str(o) for o in hydra_cfg.overrides.task]
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return job, []
+    from omegaconf import OmegaConf
+
+    recorded = Path(str(hydra_cfg.sweep.dir)) / "multirun.yaml"
+    try:
+        sweep = [str(o) for o in OmegaConf.load(recorded).hydra.overrides.task]
+    except Exception:  # another sweeper that records no multirun.yaml: name the job by all of them
+        sweep = []
+    return job, swept_overrides(job, sweep)
+
+
+def run_name(swept: list[str]) -> str:
+    """The TensorBoard run (sub-directory) of a sweep job: its swept overrides, e.g.
+    `model.num_quantizers=2` or `loss.vel_weight=1,loss.global_weight=0`; "" for a single run."""
+    name = ",".join(swept)
+    for bad in ("/", "\\", "\0"):
+        name = name.replace(bad, "_")
+    return name.lstrip(".")
+
+
+def tensorboard_version(root: Path, name: str, resuming: bool) -> str:
+    """The run sub-directory of `root` (the run's tensorboard/) to write to: `name`, or, when
+    resuming, the one the run wrote to before (so a resumed run continues in its own
+    TensorBoard run, whatever the resuming command line is)."""
+    if resuming and root.is_dir():
+        earlier = {p.parent for p in root.rglob("events.out.tfevents.*")}
+        if earlier and root / name not in earlier:
+            newest = max(
+                earlier, key=lambda p: max(f.stat().st_mtime for f in p.glob("events.out.tfevents.*"))
+            )
+            return newest.relative_to(root).as_posix() if newest != root else ""
+    return name
+
+
 class RunLogger(TensorBoardLogger):
-    """TensorBoardLogger whose hyperparameters are the run's whole flattened config, declared in
-    the HPARAMS tab with the validation metrics, so the jobs of a sweep compare there.
+    """TensorBoardLogger whose hyperparameters are the run's config as `table_hparams` orders
+    it (its overrides first, bookkeeping left out), declared in the HPARAMS tab with the
+    validation metrics, so the jobs of a sweep compare there.
 
     Metric values come from the run's own scalars of the same tags (no extra sub-run).
     """
 
-    def __init__(self, *args: Any, run_config: dict[str, Any] | None = None, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        run_config: dict[str, Any] | None = None,
+        overrides: list[str] | None = None,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(*args, **kwargs)
-        self._run_config = flatten_config({k: v for k, v in (run_config or {}).items() if k != "hydra"})
+        self._run_config = flatten_config(run_config or {})
+        self._table = table_hparams(self._run_config, list(overrides or []))
         self._hparams_written = False
 
     @rank_zero_only
@@ -48,7 +178,7 @@ class RunLogger(TensorBoardLogger):
 
         num_quantizers = int(self._run_config.get("model.num_quantizers", 0) or 0)
         metric_names = [*HP_METRICS, *(f"val/mpjpe_mm_depth{k}" for k in range(1, num_quantizers + 1))]
-        exp, ssi, sei = hparams(self._run_config, dict.fromkeys(metric_names, 0.0))
+        exp, ssi, sei = hparams(self._table, dict.fromkeys(metric_names, 0.0))
         writer = self.experiment.file_writer
         for summary in (exp, ssi, sei):
             writer.add_summary(summary)
@@ -64,6 +194,7 @@ class StepProgressBar(ProgressBar):
         self._enabled = True
         self._progress = None
         self._task = None
+        self._routed = LogsAboveBar({})
 
     def disable(self) -> None:
         self._enabled = False
@@ -95,11 +226,10 @@ class StepProgressBar(ProgressBar):
             refresh_per_second=4,
         )
         self._progress.start()
+        self._routed = LogsAboveBar.route()
         self._task = self._progress.add_task("train", total=total, completed=trainer.global_step, info="")
 
-    def on_train_batch_end(
-        self, trainer: Any, pl_module: Any, outputs: Any, batch: Any, batch_idx: int
-    ) -> None:
+    def _refresh(self, trainer: Any) -> None:
         if self._progress is None:
             return
         metrics = trainer.callback_metrics
@@ -110,14 +240,58 @@ class StepProgressBar(ProgressBar):
             info.append(f"val/mpjpe_mm {float(metrics['val/mpjpe_mm']):.1f}")
         self._progress.update(self._task, completed=trainer.global_step, info="  ".join(info))
 
+    def on_train_batch_end(
+        self, trainer: Any, pl_module: Any, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        self._refresh(trainer)
+
+    def on_validation_end(self, trainer: Any, pl_module: Any) -> None:
+        self._refresh(trainer)  # validation comes after the batch's update: show its figure now
+
     def on_train_end(self, trainer: Any, pl_module: Any) -> None:
         if self._progress is not None:
-            self._progress.update(self._task, completed=trainer.global_step)
+            self._refresh(trainer)
             self._progress.stop()
             self._progress = None
+            self._routed.restore()
 
     def on_exception(self, trainer: Any, pl_module: Any, exception: BaseException) -> None:
         self.on_train_end(trainer, pl_module)
+
+
+class LogsAboveBar:
+    """While a rich bar is live on a terminal, log records are printed above it, each on its own
+    line. Rich redirects sys.stdout and sys.stderr for that, but a logging handler (Hydra's
+    console handler) keeps the stream it was given and would write onto the bar's line:
+    `route()` points such handlers at rich's redirected streams, `restore()` undoes it."""
+
+    def __init__(self, saved: dict[logging.StreamHandler, Any]) -> None:
+        self.saved = saved
+
+    @classmethod
+    def route(cls) -> LogsAboveBar:
+        proxies = {}
+        for proxy in (sys.stdout, sys.stderr):
+            original = getattr(proxy, "rich_proxied_file", None)  # set only while rich redirects
+            if original is not None:
+                proxies[id(original)] = proxy
+        saved = {}
+        loggers = [logging.getLogger(), *logging.Logger.manager.loggerDict.values()]
+        for log in loggers:
+            for handler in getattr(log, "handlers", []):
+                if (
+                    isinstance(handler, logging.StreamHandler)
+                    and not isinstance(handler, logging.FileHandler)
+                    and id(handler.stream) in proxies
+                ):
+                    saved[handler] = handler.setStream(proxies[id(handler.stream)])
+        return cls(saved)
+
+    def restore(self) -> None:
+        for handler, stream in self.saved.items():
+            handler.flush()
+            handler.setStream(stream)
+        self.saved = {}
 
 
 def make_progress_bar(kind: str):

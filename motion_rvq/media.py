@@ -13,7 +13,8 @@ from motion_rvq.render import draw_comparison
 
 class ValidationMedia(L.Callback):
     """Histograms of code usage per layer, and ground truth beside reconstruction for the first
-    `num_motions` validation motions (the same ones every time)."""
+    `num_motions` validation motions (the same ones every time), at the step the validation
+    scalars and checkpoints carry (optimizer steps done)."""
 
     def __init__(self, num_motions: int = 4) -> None:
         self.num_motions = num_motions
@@ -42,15 +43,17 @@ class ValidationMedia(L.Callback):
         examples = getattr(pl_module, "val_examples", None)
         if self.num_motions > 0 and examples:
             motion, recon, lengths, names = examples
+            shown = range(min(self.num_motions, len(lengths)))
             mean, std = pl_module.mean.cpu(), pl_module.std.cpu()
             gt = [
                 recover_joints(denormalize(motion[i, : lengths[i]].float().cpu(), mean, std)).numpy()
-                for i in range(len(lengths))
+                for i in shown
             ]
             rec = [
                 recover_joints(denormalize(recon[i, : lengths[i]].float().cpu(), mean, std)).numpy()
-                for i in range(len(lengths))
+                for i in shown
             ]
+            skeleton = str(getattr(pl_module, "hparams", {}).get("skeleton", "smpl22"))
             with torch.no_grad():
-                image = draw_comparison(gt, rec, names=names)
+                image = draw_comparison(gt, rec, skeleton=skeleton, names=list(names)[: len(gt)])
             writer.add_image("val/skeletons", image, step, dataformats="HWC")

@@ -21,6 +21,10 @@ from motion_rvq.model.quantizer import code_perplexity, code_usage
 LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
 # validation: each term's sum over the set and what it is a mean over (frames, frame pairs, latent steps)
 VAL_TERMS = {"rec": "frames", "global": "frames", "vel": "pairs", "commit": "steps"}
+# Logged with the scalars, Lightning takes it as their TensorBoard step (and then adds no `epoch`
+# scalar): the optimizer steps done when they were measured, the number checkpoints and images
+# carry too. Validation at step 5 is the model after 5 updates; so is train/loss at step 5.
+LOG_STEP = "step"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -163,9 +167,10 @@ class RVQVAEModule(L.LightningModule):
         for i, counts in enumerate(stats.counts):
             logs[f"train/perplexity_q{i}"] = code_perplexity(counts)
             logs[f"train/usage_q{i}"] = code_usage(counts)
-        logs["lr"] = (
+        logs["train/lr"] = (
             self.optimizers().param_groups[0]["lr"] if self._trainer is not None else self.optim_cfg["lr"]
         )
+        logs[LOG_STEP] = float(self.global_step)
         self.log_dict(logs, on_step=True, on_epoch=False, batch_size=batch["motion"].shape[0])
         self.log(
             "loss",
@@ -295,6 +300,7 @@ class RVQVAEModule(L.LightningModule):
             logs[f"val/usage_q{i}"] = code_usage(counts)
             logs[f"val/dead_codes_q{i}"] = (counts == 0).sum().double()
             histograms[f"val/code_usage_q{i}"] = counts
+        logs[LOG_STEP] = torch.tensor(float(self.global_step), device=self.device)
         # already summed over ranks above: the sync only averages equal values (and keeps Lightning quiet)
         self.log_dict({k: v.float() for k, v in logs.items()}, on_step=False, on_epoch=True, sync_dist=True)
         self.val_histograms = histograms

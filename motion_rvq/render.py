@@ -18,6 +18,30 @@ def _figure_to_rgb(fig) -> np.ndarray:
     return rgba[..., :3].copy()
 
 
+def _row_view(
+    motions: list[np.ndarray], frames: np.ndarray, centres: np.ndarray, aspect: float
+) -> tuple[float, float, float]:
+    """(half-width, bottom, top) of the side views of one row, in the motions' units: every
+    joint of every motion at `frames` (x relative to that frame's centre) inside, with a margin,
+    and the height / width ratio of the panels (`aspect`), so that no panel is cut or shrunk.
+
+    motions: (T, J, 3) each (Y up); frames: (F,) frame indices; centres: (F,) the x of each view.
+    """
+    poses = np.stack([m[np.minimum(frames, len(m) - 1)] for m in motions])  # (M, F, J, 3)
+    x = np.abs(poses[..., 0] - centres[None, :, None])
+    y = poses[..., 1]
+    size = max(float(np.ptp(motions[0][frames][..., 1])), 1e-6)  # the body's height, as a scale
+    margin = 0.08 * size
+    half = max(float(x.max()) + margin, 0.45 * size)
+    bottom = min(float(y.min()), 0.0) - margin
+    top = float(y.max()) + margin
+    if top - bottom < 2 * half * aspect:
+        top = bottom + 2 * half * aspect
+    else:
+        half = (top - bottom) / (2 * aspect)
+    return half, bottom, top
+
+
 def draw_comparison(
     ground_truth: list[np.ndarray],
     reconstruction: list[np.ndarray],
@@ -26,37 +50,65 @@ def draw_comparison(
     names: list[str] | None = None,
 ) -> np.ndarray:
     """An RGB image (H, W, 3) uint8: per motion a row of `frames_per_motion` side views, ground
-    truth (blue) under the reconstruction (red).
+    truth (blue, thick) under the reconstruction (red), with a legend; sized to be read at the
+    size TensorBoard shows it. Each row's views are wide and tall enough for both motions, so a
+    reconstruction that drifts away stays in the picture (each view is centred on both).
 
-    ground_truth, reconstruction: lists of (T, J, 3) joint positions in metres (Y up).
+    ground_truth, reconstruction: lists of (T, J, 3) joint positions (Y up; metres for SMPL-22).
     """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    chains = get_skeleton(skeleton).kinematic_chains
+    chains = [list(c) for c in get_skeleton(skeleton).kinematic_chains]
     rows = max(len(ground_truth), 1)
+    panel_w, panel_h = 2.1, 2.7  # inches: figures a little taller than wide
+    legend_h = 0.6
     fig, axes = plt.subplots(
-        rows, frames_per_motion, figsize=(2.0 * frames_per_motion, 2.4 * rows), squeeze=False, dpi=72
+        rows,
+        frames_per_motion,
+        figsize=(panel_w * frames_per_motion + 0.5, panel_h * rows + legend_h),
+        squeeze=False,
+        dpi=100,
     )
     for r, (gt, rec) in enumerate(zip(ground_truth, reconstruction, strict=True)):
+        gt, rec = np.asarray(gt, dtype=np.float64), np.asarray(rec, dtype=np.float64)
         steps = np.linspace(0, len(gt) - 1, frames_per_motion).round().astype(int)
+        both = np.stack([gt[steps, :, 0], rec[np.minimum(steps, len(rec) - 1), :, 0]])  # (2, F, J)
+        centres = (both.min(axis=(0, 2)) + both.max(axis=(0, 2))) / 2  # each view follows both
+        half, bottom, top = _row_view([gt, rec], steps, centres, panel_h / panel_w)
         for c, t in enumerate(steps):
             ax = axes[r][c]
-            centre = gt[t, 0, [0, 2]]
-            for joints, color, width in ((gt[t], GT_COLOR, 2.5), (rec[t], RECON_COLOR, 1.2)):
+            for joints, color, width in (
+                (gt[t], GT_COLOR, 4.0),
+                (rec[min(t, len(rec) - 1)], RECON_COLOR, 2.2),
+            ):
                 for chain in chains:
-                    ax.plot(joints[list(chain), 0] - centre[0], joints[list(chain), 1], color=color, lw=width)
-            ax.axhline(0.0, color="0.7", lw=0.8)
-            ax.set_xlim(-1.0, 1.0)
-            ax.set_ylim(-0.1, 2.0)
+                    ax.plot(
+                        joints[chain, 0] - centres[c],
+                        joints[chain, 1],
+                        color=color,
+                        lw=width,
+                        solid_capstyle="round",
+                    )
+            ax.axhline(0.0, color="0.6", lw=1.2)
+            ax.set_xlim(-half, half)
+            ax.set_ylim(bottom, top)
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
-            title = f"t={t}" if c else f"{names[r] if names else r}  t={t}"
-            ax.set_title(title, fontsize=7)
-    fig.tight_layout()
+            for spine in ax.spines.values():
+                spine.set_color("0.85")
+            ax.set_title(f"frame {t}", fontsize=12, color="0.25")
+        axes[r][0].set_ylabel(names[r] if names else f"motion {r}", fontsize=14)
+    handles = [
+        Line2D([], [], color=GT_COLOR, lw=4.0, label="ground truth"),
+        Line2D([], [], color=RECON_COLOR, lw=2.2, label="reconstruction"),
+    ]
+    fig.legend(handles=handles, loc="upper center", ncol=2, fontsize=14, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - legend_h / fig.get_figheight()), h_pad=1.0, w_pad=0.6)
     image = _figure_to_rgb(fig)
     plt.close(fig)
     return image

@@ -1,0 +1,351 @@
+"""What a user sees of a training: TensorBoard's tags, steps and HPARAMS table, run names of a
+sweep, the best checkpoint, metrics.json from the start, the progress bar and the validation
+picture. Real tiny runs of the command from empty directories, read back from the event files."""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+SMOKE = ["debug=smoke", "callbacks.num_render_motions=1"]
+
+
+# --------------------------------------------------------------------------- reading TensorBoard
+def event_files(directory: Path) -> list[Path]:
+    return sorted(directory.glob("events.out.tfevents.*"))
+
+
+def read_tensorboard(run: Path) -> dict:
+    """One TensorBoard run directory: {"scalars": {tag: [(step, value)]}, "images": {tag: [step]},
+    "hparams": [names in the table's order], "values": {name: value}}."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import metadata
+
+    out: dict = {"scalars": {}, "images": {}, "hparams": [], "values": {}}
+    for path in event_files(run):
+        acc = EventAccumulator(str(path), size_guidance={"images": 0, "scalars": 0, "histograms": 1})
+        acc.Reload()
+        tags = acc.Tags()
+        for tag in tags["scalars"]:
+            out["scalars"].setdefault(tag, []).extend((e.step, e.value) for e in acc.Scalars(tag))
+        for tag in tags["images"]:
+            out["images"].setdefault(tag, []).extend(e.step for e in acc.Images(tag))
+        try:
+            content = acc.PluginTagToContent("hparams")
+        except KeyError:  # no hparams in this event file
+            content = {}
+        if "_hparams_/experiment" in content:
+            experiment = metadata.parse_experiment_plugin_data(content["_hparams_/experiment"])
+            out["hparams"] = [info.name for info in experiment.hparam_infos]
+        if "_hparams_/session_start_info" in content:
+            start = metadata.parse_session_start_info_plugin_data(content["_hparams_/session_start_info"])
+            for name, value in start.hparams.items():
+                out["values"][name] = getattr(value, value.WhichOneof("kind"))
+    return out
+
+
+def best_checkpoint(run_dir: Path) -> tuple[int, float]:
+    """(step in its name, the val/mpjpe_mm it was chosen by) of the run's one best checkpoint."""
+    (path,) = (run_dir / "checkpoints").glob("best-step*.ckpt")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    (state,) = [v for k, v in ckpt["callbacks"].items() if k.startswith("ModelCheckpoint")]
+    assert state["monitor"] == "val/mpjpe_mm"
+    step = int(re.fullmatch(r"best-step(\d+)\.ckpt", path.name).group(1))
+    assert ckpt["global_step"] == step
+    return step, float(state["current_score"])
+
+
+def is_bookkeeping(name: str) -> bool:
+    return name.split(".")[0] in ("callbacks", "paths", "logger", "hydra", "resume", "ckpt_path")
+
+
+# --------------------------------------------------------------------------- one run
+@pytest.fixture(scope="module")
+def smoke_run(commands):
+    """debug=smoke for 7 steps (validations at 5 and 7), with the rich progress bar."""
+    ran = commands("motion-rvq-train", *SMOKE, "trainer.max_steps=7", "callbacks.progress_bar=rich")
+    return ran, ran.run_dir
+
+
+def test_tensorboard_logs_the_learning_rate_under_train_and_no_epoch(smoke_run):
+    _, run_dir = smoke_run
+    tb = read_tensorboard(run_dir / "tensorboard")
+    assert "train/lr" in tb["scalars"] and "lr" not in tb["scalars"]
+    assert "epoch" not in tb["scalars"] and "step" not in tb["scalars"]
+    assert all(tag.startswith(("train/", "val/")) for tag in tb["scalars"]), sorted(tb["scalars"])
+    assert [s for s, _ in tb["scalars"]["train/loss"]] == list(range(7))  # the loss after s updates
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert "train/lr" in metrics and "lr" not in metrics
+
+
+def test_validation_scalars_images_checkpoints_and_metrics_share_the_step(smoke_run):
+    _, run_dir = smoke_run
+    tb = read_tensorboard(run_dir / "tensorboard")
+    val = tb["scalars"]["val/mpjpe_mm"]
+    assert [s for s, _ in val] == [5, 7]  # after 5 steps, then after the last one (not every 5)
+    assert tb["images"]["val/skeletons"] == [5, 7]
+    for tag in ("val/rec", "val/usage_q0", "val/mpjpe_mm_depth1"):
+        assert [s for s, _ in tb["scalars"][tag]] == [5, 7], tag
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["step"] == 7
+    assert metrics["val/mpjpe_mm"] == pytest.approx(val[-1][1], rel=1e-6)  # the final validation
+
+
+def test_the_best_checkpoint_is_the_minimum_of_the_logged_validations(smoke_run):
+    _, run_dir = smoke_run
+    val = read_tensorboard(run_dir / "tensorboard")["scalars"]["val/mpjpe_mm"]
+    best_step, best_score = best_checkpoint(run_dir)
+    step, value = min(val, key=lambda item: item[1])
+    assert best_step == step
+    assert best_score == pytest.approx(value, rel=1e-6)
+
+
+def test_the_progress_bar_ends_on_the_final_figure_and_lightning_stop_line_is_gone(smoke_run):
+    ran, run_dir = smoke_run
+    output = ran.stdout + ran.stderr
+    shown = re.findall(r"val/mpjpe_mm (\d+\.\d)\b", output)
+    assert shown, output[-2000:]
+    final = json.loads((run_dir / "metrics.json").read_text())["val/mpjpe_mm"]
+    assert shown[-1] == f"{final:.1f}"
+    assert "`Trainer.fit` stopped" not in output
+
+
+def test_hparams_lead_with_the_overrides_then_model_loss_optim_without_bookkeeping(smoke_run):
+    _, run_dir = smoke_run
+    tb = read_tensorboard(run_dir / "tensorboard")
+    names = tb["hparams"]
+    assert names[:2] == ["debug", "trainer.max_steps"]  # as given; callbacks.* overrides left out
+    assert tb["values"]["trainer.max_steps"] == 7 and tb["values"]["debug"] == "smoke"
+    assert not [n for n in names if is_bookkeeping(n)]
+    first = {
+        section: next(i for i, n in enumerate(names) if n.startswith(section))
+        for section in ("model.", "loss.", "optim.", "data.")
+    }
+    assert first["model."] < first["loss."] < first["optim."] < first["data."]
+    assert set(tb["values"]) == set(names)
+
+
+# --------------------------------------------------------------------------- a sweep
+@pytest.fixture(scope="module")
+def sweep(commands):
+    """Two jobs shorter than val_check_interval (5): each must still have its best checkpoint."""
+    ran = commands(
+        "motion-rvq-train",
+        "-m",
+        *SMOKE,
+        "callbacks.progress_bar=none",
+        "trainer.max_steps=3",
+        "model.num_quantizers=1,2",
+    )
+    (sweep_dir,) = (ran.cwd / "multirun").glob("*/*")
+    return ran, sweep_dir
+
+
+def test_sweep_jobs_are_tensorboard_runs_named_by_their_swept_overrides(sweep):
+    _, sweep_dir = sweep
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+
+    tb = EventMultiplexer().AddRunsFromDirectory(str(sweep_dir))
+    runs = sorted(tb.Runs())
+    assert runs == ["0/tensorboard/model.num_quantizers=1", "1/tensorboard/model.num_quantizers=2"], runs
+    for job, layers in (("0", 1), ("1", 2)):
+        run = read_tensorboard(sweep_dir / job / "tensorboard" / f"model.num_quantizers={layers}")
+        assert run["hparams"][0] == "model.num_quantizers"  # the swept key first
+        assert run["values"]["model.num_quantizers"] == layers
+        assert run["hparams"][1:3] == ["debug", "trainer.max_steps"]
+        assert not [n for n in run["hparams"] if is_bookkeeping(n)]
+
+
+def test_a_run_shorter_than_val_check_interval_has_its_best_checkpoint(sweep):
+    _, sweep_dir = sweep
+    for job in ("0", "1"):
+        metrics = json.loads((sweep_dir / job / "metrics.json").read_text())
+        assert metrics["status"] == "completed" and metrics["step"] == 3
+        step, score = best_checkpoint(sweep_dir / job)
+        assert step == 3 and score == pytest.approx(metrics["val/mpjpe_mm"], rel=1e-6)
+
+
+def test_the_sweep_is_still_summarised_by_job_directory(sweep, commands):
+    _, sweep_dir = sweep
+    commands("motion-rvq-summarize", str(sweep_dir))
+    text = (sweep_dir / "summary.csv").read_text()
+    assert text.count("\n0,") == 1 and text.count("\n1,") == 1, text[:500]
+
+
+def test_a_resumed_sweep_job_continues_in_its_tensorboard_run(sweep, commands):
+    _, sweep_dir = sweep
+    job = sweep_dir / "1"
+    run = job / "tensorboard" / "model.num_quantizers=2"
+    before = len(event_files(run))
+    commands("motion-rvq-train", f"resume={job}", "trainer.max_steps=5")
+    assert len(event_files(run)) == before + 1
+    assert not event_files(job / "tensorboard")  # no second run beside it
+    steps = [s for s, _ in read_tensorboard(run)["scalars"]["train/loss"]]
+    assert sorted(set(steps)) == list(range(5))
+    assert json.loads((job / "metrics.json").read_text())["step"] == 5
+
+
+# --------------------------------------------------------------------------- in-process pieces
+def test_metrics_json_says_running_from_the_start_of_training(tmp_path, compose):
+    """A run stopped before its first validation leaves a metrics.json with its status."""
+    import lightning as L
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from motion_rvq.callbacks import MetricsJson
+    from motion_rvq.module import RVQVAEModule
+
+    seen = {}
+
+    class StopAtStart(L.Callback):
+        def on_train_start(self, trainer, pl_module):
+            seen.update(json.loads((tmp_path / "metrics.json").read_text()))
+            raise RuntimeError("stopped before the first step")
+
+    cfg = compose("train", *SMOKE, outside_run=True)
+    trainer = L.Trainer(
+        max_steps=3,
+        logger=False,
+        enable_progress_bar=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        callbacks=[MetricsJson(tmp_path / "metrics.json"), StopAtStart()],
+    )
+    module = RVQVAEModule(model=OmegaConf.to_container(cfg.model, resolve=True))
+    with pytest.raises(RuntimeError, match="before the first step"):
+        trainer.fit(module, datamodule=instantiate(cfg.data, _convert_="all"))
+    assert seen == {"status": "running", "step": 0}
+
+
+def test_swept_overrides_are_those_the_sweep_command_does_not_give_as_they_are():
+    from motion_rvq.logging import run_name, swept_overrides
+
+    sweep = ["+sweep=depth", "debug=smoke", "loss.vel_weight=0,1"]
+    job = ["model.num_quantizers=4", "+sweep=depth", "debug=smoke", "loss.vel_weight=1"]
+    assert swept_overrides(job, sweep) == ["model.num_quantizers=4", "loss.vel_weight=1"]
+    assert swept_overrides(job, None) == []
+    assert (
+        run_name(["model.num_quantizers=4", "loss.vel_weight=1"])
+        == "model.num_quantizers=4,loss.vel_weight=1"
+    )
+    assert run_name(["data.data_dir=/a/../b"]) == "data.data_dir=_a_.._b"  # one directory, never a path
+
+
+def test_table_hparams_order_and_group_choices():
+    from motion_rvq.logging import flatten_config, table_hparams
+
+    flat = flatten_config(
+        {
+            "callbacks": {"progress_bar": "none"},
+            "paths": {"data_dir": "/x"},
+            "trainer": {"max_steps": 10, "log_every_n_steps": 1},
+            "data": {"batch_size": 8, "data_dir": "/x/synthetic"},
+            "optim": {"lr": 1e-3},
+            "loss": {"vel_weight": 2.0},
+            "model": {"num_quantizers": 6, "num_embeddings": 32},
+            "seed": 42,
+            "resume": None,
+        }
+    )
+    table = table_hparams(flat, ["model.num_embeddings=32", "data=synthetic", "callbacks.progress_bar=none"])
+    assert list(table) == [
+        "model.num_embeddings",
+        "data",
+        "model.num_quantizers",
+        "loss.vel_weight",
+        "optim.lr",
+        "data.batch_size",
+        "seed",
+        "trainer.max_steps",
+    ]
+    assert table["data"] == "synthetic" and table["model.num_embeddings"] == 32
+
+
+def test_resume_finds_the_tensorboard_run_written_before(tmp_path):
+    from torch.utils.tensorboard import SummaryWriter
+
+    from motion_rvq.logging import tensorboard_version
+
+    root = tmp_path / "tensorboard"
+    assert tensorboard_version(root, "model.num_quantizers=2", resuming=True) == "model.num_quantizers=2"
+    with SummaryWriter(str(root / "model.num_quantizers=2")) as writer:
+        writer.add_scalar("train/loss", 1.0, 0)
+    assert tensorboard_version(root, "", resuming=True) == "model.num_quantizers=2"
+    assert tensorboard_version(root, "", resuming=False) == ""
+
+
+def drifting_pair(drift: float) -> tuple[np.ndarray, np.ndarray]:
+    """A standing SMPL-22-like figure (T, 22, 3) in metres and a reconstruction that drifts
+    sideways by `drift` metres over the motion and floats 0.3 m up."""
+    rng = np.random.default_rng(0)
+    pose = np.concatenate(
+        [rng.uniform(-0.25, 0.25, (22, 1)), rng.uniform(0.0, 1.7, (22, 1)), rng.uniform(-0.1, 0.1, (22, 1))],
+        axis=1,
+    )
+    gt = np.repeat(pose[None], 40, axis=0)
+    rec = gt.copy()
+    rec[..., 0] += np.linspace(0.0, drift, 40)[:, None]
+    rec[..., 1] += 0.3
+    return gt, rec
+
+
+def test_the_skeleton_view_holds_a_drifting_reconstruction():
+    from motion_rvq.render import _row_view
+
+    gt, rec = drifting_pair(drift=2.0)
+    frames = np.array([0, 13, 26, 39])
+    both = np.stack([gt[frames, :, 0], rec[frames, :, 0]])
+    centres = (both.min(axis=(0, 2)) + both.max(axis=(0, 2))) / 2
+    half, bottom, top = _row_view([gt, rec], frames, centres, aspect=1.3)
+    for motion in (gt, rec):
+        x = motion[frames, :, 0] - centres[:, None]
+        assert np.abs(x).max() < half
+        assert bottom < motion[frames, :, 1].min() and motion[frames, :, 1].max() < top
+    assert (top - bottom) / (2 * half) == pytest.approx(1.3)  # fills the panel: no squeezed view
+
+
+def test_the_validation_picture_is_large_with_a_legend(tmp_path):
+    from motion_rvq.render import GT_COLOR, RECON_COLOR, draw_comparison
+
+    gt, rec = drifting_pair(drift=2.0)
+    image = draw_comparison([gt, gt], [rec, gt], names=["drifting", "exact"])
+    assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[1] >= 800  # legible when scaled
+    top = image[: image.shape[0] // 20]  # the legend's strip
+    for color in (GT_COLOR, RECON_COLOR):
+        rgb = np.array([int(color[i : i + 2], 16) for i in (1, 3, 5)])
+        assert (np.abs(top.astype(int) - rgb).sum(-1) < 40).sum() > 50, color
+    from PIL import Image
+
+    Image.fromarray(image).save(tmp_path / "val_skeletons.png")  # a valid picture
+
+
+def test_log_records_print_above_a_live_rich_bar(capsys):
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from motion_rvq.logging import LogsAboveBar
+
+    log = logging.getLogger("motion_rvq.test_bar")
+    handler = logging.StreamHandler(sys.stdout)  # as Hydra's console handler: the stream it was given
+    log.addHandler(handler)
+    log.propagate = False
+    screen = io.StringIO()
+    try:
+        with Progress(console=Console(file=screen, force_terminal=True, width=80)) as progress:
+            progress.add_task("train", total=10)
+            routed = LogsAboveBar.route()
+            log.warning("a line of its own")
+            routed.restore()
+        assert handler.stream is sys.stdout
+    finally:
+        log.removeHandler(handler)
+    assert "a line of its own" in screen.getvalue()  # printed by rich, above the bar
+    assert "a line of its own" not in capsys.readouterr().out  # not written past rich onto the bar
