@@ -32,7 +32,9 @@ import yaml
 from datamodules.io import atomic_write, save_text_atomic
 
 MAIN_METRIC = "val/mpjpe_mm"
-HEAD_METRICS = ("val/mpjpe_mm", "val/rec", "val/loss")
+TRAIN_METRIC = "train_split/mpjpe_mm"  # the same measure on the train split (metrics.json, eval_train_split)
+RATE = "bits_per_second"
+HEAD_METRICS = ("val/mpjpe_mm", TRAIN_METRIC, RATE, "val/rec", "val/loss")
 ERROR_CHARS = 120
 _DEPTH = re.compile(r"^val/mpjpe_mm_depth(\d+)$")
 _LAYER = re.compile(r"^val/(usage|perplexity)_q(\d+)$")
@@ -343,7 +345,17 @@ def plot_metric_vs_param(
         members = sorted(members, key=lambda j: position[j.overrides[key]])
         xs = [position[j.overrides[key]] for j in members]
         ys = [j.value(metric) for j in members]
-        ax.plot(xs, ys, marker="o", label=label or None)
+        line = ax.plot(xs, ys, marker="o", label=f"{label} held out" if label else "held out (val)")[0]
+        train = [(x, j.value(TRAIN_METRIC)) for x, j in zip(xs, members, strict=True)]
+        train = [(x, y) for x, y in train if y is not None]
+        if metric == MAIN_METRIC and train:
+            ax.plot(
+                *zip(*train, strict=True),
+                marker="s",
+                linestyle="--",
+                color=line.get_color(),
+                label=f"{label} train split" if label else "train split",
+            )
     if numeric:
         xs = [p for p in position.values() if p is not None]
         if min(xs) > 0 and max(xs) / min(xs) >= 10:
@@ -356,8 +368,7 @@ def plot_metric_vs_param(
     ax.set_ylabel(metric)
     ax.set_title(f"{metric} vs {key}" + (f" ({failed} failed jobs not shown)" if failed else ""), fontsize=9)
     ax.grid(alpha=0.3)
-    if any(groups):
-        ax.legend(fontsize=7)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     path = _save_figure(fig, out_dir / f"mpjpe_vs_{_safe_name(key)}.png")
     plt.close(fig)
@@ -365,21 +376,31 @@ def plot_metric_vs_param(
 
 
 def plot_rate_distortion(jobs: Sequence[Job], out_dir: Path) -> Path | None:
-    """MPJPE against the number of layers decoded (val/mpjpe_mm_depth{k}), one line a job."""
+    """MPJPE against the rate: the bits per second of the first k layers (from bits_per_second;
+    the number of layers where a job lacks it), one line a job from val/mpjpe_mm_depth{k}, and
+    each job's train-split MPJPE at its full depth as an open square."""
     curves = {j.name: (j, depth_curve(j)) for j in jobs if not j.failed and depth_curve(j)}
     if not curves:
         return None
+    in_bits = all(job.value(RATE) is not None for job, _ in curves.values())
     swept = swept_keys(jobs)
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, (job, points) in curves.items():
+        per_layer = job.value(RATE) / len(points) if in_bits else 1.0
         label = name + "".join(f" {k.split('.')[-1]}={job.overrides.get(k, '-')}" for k in swept)
-        ax.plot([k for k, _ in points], [v for _, v in points], marker="o", label=label)
-    depths = sorted({k for _, points in curves.values() for k, _ in points})
-    ax.set_xticks(depths)
-    ax.set_xlabel("layers decoded (depth)")
-    ax.set_ylabel("val MPJPE (mm)")
-    ax.set_title("rate-distortion: MPJPE by number of RVQ layers", fontsize=9)
+        xs = [k * per_layer for k, _ in points]
+        line = ax.plot(xs, [v for _, v in points], marker="o", label=label)[0]
+        if (train := job.value(TRAIN_METRIC)) is not None:
+            ax.plot([xs[-1]], [train], marker="s", fillstyle="none", linestyle="none", color=line.get_color())
+    if not in_bits:
+        ax.set_xticks(sorted({k for _, points in curves.values() for k, _ in points}))
+    ax.set_xlabel("bits per second (first k layers decoded)" if in_bits else "layers decoded (depth)")
+    ax.set_ylabel("MPJPE (mm)")
+    title = "rate-distortion: val MPJPE by layers decoded"
+    if any(job.value(TRAIN_METRIC) is not None for job, _ in curves.values()):
+        title += "; squares: train split, all layers"
+    ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, ncol=2 if len(curves) > 8 else 1)
     fig.tight_layout()

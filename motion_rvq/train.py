@@ -38,7 +38,9 @@ RESUMABLE_OVERRIDES = (
     "model.compile",
     "data.num_workers",
     "callbacks.progress_bar",
+    "eval_train_split",
 )
+TRAIN_SPLIT_KEY = "train_split/mpjpe_mm"
 
 
 def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
@@ -46,14 +48,27 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     import lightning as L
     from hydra.utils import instantiate
 
-    from motion_rvq.callbacks import ExactResume, LastCheckpoint, MetricsJson, Preempted, write_metrics
+    from motion_rvq.callbacks import (
+        ExactResume,
+        LastCheckpoint,
+        MetricsJson,
+        Preempted,
+        ValidateAtEnd,
+        write_metrics,
+    )
     from motion_rvq.checkpointing import (
         AtomicCheckpointIO,
         check_compatible,
         checkpoint_step,
         load_checkpoint,
     )
-    from motion_rvq.logging import RunLogger, make_progress_bar
+    from motion_rvq.logging import (
+        RunLogger,
+        hydra_overrides,
+        make_progress_bar,
+        run_name,
+        tensorboard_version,
+    )
     from motion_rvq.media import ValidationMedia
     from motion_rvq.module import RVQVAEModule
 
@@ -70,6 +85,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         validate_config(cfg)
         if rank_zero:
             remove_partial_writes(run_dir / "checkpoints")
+            if not metrics_path.is_file():  # a run killed before its first validation has one too
+                write_metrics(metrics_path, "running", 0, {})
         ckpt_path = cfg.get("ckpt_path")
         if ckpt_path:
             checkpoint = load_checkpoint(ckpt_path)  # fail early, naming the file, if it cannot be used
@@ -96,14 +113,24 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             ckpt_path, resumed_step = resume_checkpoint(
                 run_dir, module, bool(cfg.get("resume_fallback")), rank_zero
             )
+        # A sweep job's TensorBoard run is named after its swept overrides; a resumed run
+        # continues in the TensorBoard run it wrote before.
+        job_overrides, swept = hydra_overrides()
+        tb_root = run_dir / cfg.logger.name
+        version = tensorboard_version(tb_root, run_name(swept), resuming=bool(ckpt_path or cfg.get("resume")))
         # TensorBoard drops what an interrupted earlier session logged past the resumed step
-        purge = {} if resumed_step is None else {"purge_step": resumed_step}
+        # (all of it when the run starts over: killed before its first checkpoint)
+        purge_step = resumed_step
+        if purge_step is None and any((tb_root / version).glob("events.out.tfevents.*")):
+            purge_step = 0
+        purge = {} if purge_step is None else {"purge_step": purge_step}
         logger = RunLogger(
             save_dir=str(run_dir),
             name=cfg.logger.name,
-            version="",
+            version=version,
             default_hp_metric=False,
             run_config=OmegaConf.to_container(cfg, resolve=True),
+            overrides=[*swept, *(o for o in job_overrides if o not in swept)],
             **purge,
         )
         ckpt_cfg = cfg.callbacks.checkpoint
@@ -123,6 +150,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             ExactResume(),
             checkpoint_cb,
             last_cb,
+            ValidateAtEnd(),
             ValidationMedia(int(cfg.callbacks.num_render_motions)),
             *(instantiate(extra) for extra in cfg.callbacks.get("extra") or []),
         ]
@@ -156,6 +184,10 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 raise RuntimeError("training was interrupted")
             if not _validated_at(trainer, trainer.global_step):  # the same launched ranks validate
                 trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
+                if not checkpoint_cb.best_model_path and trainer.global_step:  # ModelCheckpoint saw none
+                    trainer.save_checkpoint(
+                        run_dir / "checkpoints" / f"best-step{trainer.global_step:06d}.ckpt"
+                    )
         final = {**metrics_cb.collect(trainer)}
         step = trainer.global_step or _saved_step(run_dir / "checkpoints" / "last.ckpt")
         if trainer.is_global_zero and rank_zero:
@@ -300,12 +332,14 @@ def run_ddp_child(payload: str) -> None:
 
 class _DropTips(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
-        return "Tip:" not in record.getMessage()
+        message = record.getMessage()
+        # "`Trainer.fit` stopped: `max_steps=10` reached.": the closing lines say where it stopped
+        return "Tip:" not in message and not message.startswith("`Trainer.fit` stopped")
 
 
 def quiet_lightning_tips() -> None:
     """One console handler (Hydra's), and no advertising: Lightning adds a handler of its own and
-    recommends services at start-up."""
+    recommends services at start-up (nor its line on why fit stopped, printed under the bar)."""
     for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
         log = logging.getLogger(name)
         for handler in list(log.handlers):
@@ -344,16 +378,81 @@ def _validated_at(trainer: Any, step: int) -> bool:
     return getattr(trainer.lightning_module, "last_validated_step", None) == step
 
 
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.1f} min"
+
+
 def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
-    mpjpe = result.get("val/mpjpe_mm")
+    """The closing lines: where everything is, and what the two figures measure."""
+
+    def figure(key: str) -> str:
+        value = result.get(key)
+        return f"{value:7.2f}" if isinstance(value, float) else "    n/a"
+
     lines = [
-        f"motion-rvq-train finished in {took / 60:.1f} min at step {result['step']}",
-        f"  val/mpjpe_mm: {mpjpe:.2f}" if isinstance(mpjpe, float) else "  val/mpjpe_mm: n/a",
+        f"motion-rvq-train finished in {_duration(took)} at step {result['step']}",
+        f"  val/mpjpe_mm: {figure('val/mpjpe_mm')} mm  held out: the val split's motions, never trained on",
+    ]
+    if TRAIN_SPLIT_KEY in result:
+        lines.append(
+            f"  train split:  {figure(TRAIN_SPLIT_KEY)} mm  the same measure on the motions it trained on"
+        )
+    lines += [
         f"  checkpoints:  {run_dir / 'checkpoints'}",
         f"  tensorboard:  tensorboard --logdir {run_dir / 'tensorboard'}",
         f"  metrics:      {run_dir / 'metrics.json'}",
     ]
     return "\n".join(lines)
+
+
+def final_split_figures(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
+    """What metrics.json adds after a completed run: `bits_per_second` of the tokens, and with
+    `eval_train_split` the final model's MPJPE on the train split (whole motions, by the
+    protocol of motion-rvq-eval), beside the held-out val/mpjpe_mm."""
+    import math
+
+    fps = float(cfg.data.get("fps") or 20.0)
+    model = cfg.model
+    figures = {
+        "bits_per_second": int(model.num_quantizers)
+        * math.log2(int(model.num_embeddings))
+        * fps
+        / int(model.downsampling_ratio)
+    }
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if cfg.get("eval_train_split") and last.is_file():
+        import numpy as np
+
+        from motion_rvq.eval import (
+            first_crops,
+            make_datamodule,
+            read_eval_split,
+            resolve_device,
+            run_protocol,
+        )
+        from motion_rvq.inference import load_tokenizer
+
+        tokenizer = load_tokenizer(last, map_location=resolve_device("auto"))
+        dm = make_datamodule(cfg)
+        motions = read_eval_split(dm, "train").motions
+        starts, crops = first_crops(np.asarray([len(m) for m in motions]), int(dm.max_length))
+        order = np.arange(len(motions))
+        result = run_protocol(tokenizer, motions, starts, crops, order, batch_size=32, details=False)
+        figures[TRAIN_SPLIT_KEY] = result["mpjpe_mm"]
+    return figures
+
+
+def add_final_figures(cfg: DictConfig, run_dir: Path, result: dict[str, Any]) -> dict[str, Any]:
+    """`result` with `final_split_figures`, also written into the run's metrics.json."""
+    from datamodules.io import save_json_atomic
+
+    if result.get("status") != "completed" or not launched_as_rank_zero():
+        return result
+    figures = final_split_figures(cfg, run_dir)
+    path = run_dir / "metrics.json"
+    saved = json.loads(path.read_text()) if path.is_file() else {}
+    save_json_atomic(path, {**saved, **figures})
+    return {**result, **figures}
 
 
 class RunDirConflict(ConfigError):
@@ -476,7 +575,7 @@ def main(cfg: DictConfig) -> float | None:
         validate_config(cfg)
         if launched_as_rank_zero():
             save_run_config(cfg, run_dir)
-        result = run_training(cfg, run_dir)
+        result = add_final_figures(cfg, run_dir, run_training(cfg, run_dir))
     except RunDirConflict as e:  # stop the whole sweep: every job would meet another run's files
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
