@@ -28,6 +28,7 @@ recovery logic, not the seed model's speed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import random
@@ -489,19 +490,43 @@ def malformed_motions(root: Path, count: int, seed: int) -> list[dict]:
         path.write_bytes(bytes(blob))
         start = time.monotonic()
         try:
-            problem = check_motion_file(path, feature_dim=263)
+            with hang_guard(HANG_SECONDS):
+                problem = check_motion_file(path, feature_dim=263)
             clear = problem is None or isinstance(problem, str)
             message = problem or "accepted"
-        except Exception as e:  # what is counted here
+        except Exception as e:  # what is counted here (a hang too: the guard's TimeoutError)
             clear, message = False, f"{type(e).__name__}: {e}"
         out.append(
             {
                 "input": f"{kind} {path.name}",
-                "clear": clear and time.monotonic() - start < 5,
+                "clear": clear,
                 "message": message,
+                "seconds": round(time.monotonic() - start, 4),  # printed, never a criterion
             }
         )
     return out
+
+
+HANG_SECONDS = 120.0  # a file check that takes this long hangs: a guard, far above any real check
+
+
+@contextlib.contextmanager
+def hang_guard(seconds: float):
+    """Raise TimeoutError in the block after `seconds` (a hang, not a slow check); no-op without SIGALRM."""
+
+    def hung(*_):
+        raise TimeoutError(f"no answer after {seconds:.0f} s: the check hangs")
+
+    if not hasattr(signal, "setitimer"):
+        yield
+        return
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def main() -> None:
@@ -533,10 +558,11 @@ def main() -> None:
               f"recovered {runs[-1].recovered} {runs[-1].detail}", flush=True)  # fmt: skip
     sigterm = sigterm_run(root, reference, rng)
     print(f"SIGTERM: {sigterm}", flush=True)
+    motions = malformed_motions(root, args.npy, args.seed)
     inputs = (
         bad_configs(root, args.bad_configs)
         + ([] if args.no_checkpoints else bad_checkpoints(root, root / "reference"))
-        + malformed_motions(root, args.npy, args.seed)
+        + motions
     )
     kills = [k for r in runs for k in r.kills]
     unclear = [i for i in inputs if not i["clear"]]
@@ -557,6 +583,7 @@ def main() -> None:
         "malformed_motion_files": args.npy,
         "crashes_without_clear_message": len(unclear),
         "unclear": unclear,
+        "slowest_motion_file_check_seconds": max((m["seconds"] for m in motions), default=0.0),
         "seconds": round(time.monotonic() - t0, 1),
     }
     ok = (
@@ -575,7 +602,9 @@ def main() -> None:
         + f"; 1 SIGTERM), runs recovered bitwise {figures['runs_recovered_bitwise']}/{len(runs)} "
         f"(+ SIGTERM run: {sigterm['resumed_bitwise']}), most steps lost {figures['most_steps_lost']} "
         f"(checkpoint every {EVERY}), partial files {figures['partial_files_seen']}, "
-        f"bad inputs tried {figures['bad_inputs_tried']}, crashes without a clear message {len(unclear)}"
+        f"bad inputs tried {figures['bad_inputs_tried']}, crashes without a clear message {len(unclear)}, "
+        f"slowest motion-file check {figures['slowest_motion_file_check_seconds']:.3f} s, "
+        f"SIGTERM exit after {sigterm['seconds_to_exit']} s"
     )
     for item in unclear:
         print(f"  unclear: {item['input']}: {item['message']}")

@@ -1,8 +1,37 @@
+"""Shared test fixtures: seeds, the session's data directory, the console scripts as a user runs
+them, the tiny training overrides and config composition.
+
+Data: every test runs with MOTION_RVQ_DATA_DIR set to one directory under pytest's temporary
+directory for the session (built data is shared by the session's tests, since building the demo
+costs about 1.5 s, but never by two sessions, and nothing goes to ~/.cache).
+"""
+
+from __future__ import annotations
+
+import os
 import random
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+REPO = Path(__file__).resolve().parent.parent
+
+# Overrides for a real but tiny training on the synthetic data, shared by the command tests.
+TINY_TRAINING = [
+    "data=synthetic",
+    "model.latent_dim=32",
+    "model.hidden_dim=64",
+    "model.num_embeddings=32",
+    "data.batch_size=16",
+    "callbacks.progress_bar=none",
+]
 
 
 @pytest.fixture(autouse=True)
@@ -11,6 +40,21 @@ def _seed_everything():
     np.random.seed(0)
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture(scope="session", autouse=True)
+def data_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's MOTION_RVQ_DATA_DIR (set for every test and every command it runs)."""
+    path = tmp_path_factory.mktemp("motion-rvq-data")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("MOTION_RVQ_DATA_DIR", str(path))
+        yield path
+
+
+@pytest.fixture(scope="session")
+def tiny_training() -> list[str]:
+    """Overrides for a real but tiny training on the synthetic data (a fresh list each use)."""
+    return list(TINY_TRAINING)
 
 
 def smooth_motion(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tensor:
@@ -33,12 +77,114 @@ def wave_motion(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tenso
     return torch.sin(speed * harmonic * t + phase * harmonic)
 
 
-# Overrides for a real but tiny training on the synthetic data, shared by the command tests.
-TINY_TRAINING = [
-    "data=synthetic",
-    "model.latent_dim=32",
-    "model.hidden_dim=64",
-    "model.num_embeddings=32",
-    "data.batch_size=16",
-    "callbacks.progress_bar=none",
-]
+# ------------------------------------------------------------------------- the commands
+def console_script(name: str) -> str:
+    """The installed console script `name` (beside this interpreter, else on PATH)."""
+    beside = Path(sys.executable).with_name(name)
+    found = str(beside) if beside.exists() else shutil.which(name)
+    if found is None:
+        raise AssertionError(f"{name} is not installed: run `pip install -e .` in {REPO}")
+    return found
+
+
+@dataclass
+class Ran:
+    """A finished command: its process and the directory it ran in."""
+
+    proc: subprocess.CompletedProcess
+    cwd: Path
+
+    @property
+    def returncode(self) -> int:
+        return self.proc.returncode
+
+    @property
+    def stdout(self) -> str:
+        return self.proc.stdout
+
+    @property
+    def stderr(self) -> str:
+        return self.proc.stderr
+
+    @property
+    def run_dir(self) -> Path:
+        """The one Hydra run directory the command made under `cwd` (outputs/.../<time>)."""
+        found = sorted(p.parent for p in (self.cwd / "outputs").glob("**/.hydra"))
+        if len(found) != 1:
+            raise AssertionError(f"expected one run directory under {self.cwd / 'outputs'}, found {found}")
+        return found[0]
+
+
+class Commands:
+    """The project's commands run as a user types them: `motion-rvq-train ARGS` from an empty
+    working directory (a fresh one under the session's tmp dir unless `cwd` is given), with no
+    run-directory override, the data in the session's MOTION_RVQ_DATA_DIR."""
+
+    def __init__(self, factory: pytest.TempPathFactory) -> None:
+        self._factory = factory
+
+    def fresh_dir(self) -> Path:
+        return self._factory.mktemp("cwd")
+
+    def argv(self, command: str, *args: str) -> list[str]:
+        return [console_script(command), *map(str, args)]
+
+    def __call__(
+        self,
+        command: str,
+        *args: str,
+        cwd: Path | None = None,
+        check: bool = True,
+        timeout: float = 600,
+        env: dict[str, str] | None = None,
+    ) -> Ran:
+        """Run `command ARGS` to the end; with `check`, a non-zero exit fails with its stderr.
+        `timeout` is a hang guard, not a figure."""
+        cwd = cwd if cwd is not None else self.fresh_dir()
+        cwd.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.run(
+            self.argv(command, *args),
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            cwd=cwd,
+            env={**os.environ, **(env or {})},
+        )
+        if check and proc.returncode != 0:
+            raise AssertionError(
+                f"{command} {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
+            )
+        return Ran(proc, cwd)
+
+    def popen(self, command: str, *args: str, cwd: Path, **kwargs) -> subprocess.Popen:
+        """Start `command ARGS` in `cwd` and return at once (for signals and kills)."""
+        cwd.mkdir(parents=True, exist_ok=True)
+        return subprocess.Popen(self.argv(command, *args), cwd=cwd, **kwargs)
+
+
+@pytest.fixture(scope="session")
+def commands(tmp_path_factory: pytest.TempPathFactory) -> Commands:
+    return Commands(tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def compose() -> Callable:
+    """compose(config_name, *overrides, outside_run=False): a real config of conf/, composed
+    as the command would. outside_run: fill the ${hydra:...} paths that only a Hydra run sets."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from motion_rvq.train import CONFIG_DIR
+
+    def composed(config_name: str, *overrides: str, outside_run: bool = False):
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+            cfg = hydra_compose(config_name=config_name, overrides=list(overrides))
+        GlobalHydra.instance().clear()
+        if outside_run:
+            cfg.paths.root_dir = str(REPO)
+            cfg.paths.output_dir = "unused"
+        return cfg
+
+    return composed

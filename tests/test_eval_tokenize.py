@@ -4,61 +4,21 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_TRAINING
-
-TRAIN = [*TINY_TRAINING, "trainer.max_steps=6"]
-
-
-def run(module: str, *args: str, data_dir: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)}
-    cmd = [sys.executable, "-m", f"motion_rvq.{module}", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
-
-
-def check(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
-    if proc.returncode != 0:
-        raise AssertionError(f"command failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return proc
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("evaltok")
-    data = root / "data"
-    check(run("train", *TRAIN, f"hydra.run.dir={root / 'run'}", data_dir=data))
-    ckpt = root / "run" / "checkpoints" / "last.ckpt"
-    check(
-        run(
-            "eval", "data=synthetic", f"ckpt_path={ckpt}", "repeats=3",
-            f"hydra.run.dir={root / 'eval'}", data_dir=data,
-        )
-    )  # fmt: skip
-    check(
-        run(
-            "tokenize", "data=synthetic", f"ckpt_path={ckpt}", f"out_dir={root / 'tokens'}",
-            f"hydra.run.dir={root / 'tokrun'}", data_dir=data,
-        )
-    )  # fmt: skip
-    return {"root": root, "data": data, "ckpt": ckpt, "eval": root / "eval", "tokens": root / "tokens"}
-
-
-def compose(name: str, *overrides: str):
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-
-    from motion_rvq.train import CONFIG_DIR
-
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-        return hydra_compose(config_name=name, overrides=list(overrides))
+def trained(commands, tiny_training, data_cache) -> dict[str, Path]:
+    train = commands("motion-rvq-train", *tiny_training, "trainer.max_steps=6")
+    ckpt = train.run_dir / "checkpoints" / "last.ckpt"
+    evaluated = commands("motion-rvq-eval", "data=synthetic", f"ckpt_path={ckpt}", "repeats=3")
+    tokens = commands("motion-rvq-tokenize", "data=synthetic", f"ckpt_path={ckpt}", "out_dir=tokens")
+    return {"data": data_cache, "ckpt": ckpt, "eval": evaluated.run_dir, "tokens": tokens.cwd / "tokens"}
 
 
 def test_eval_json_has_the_contract_keys_and_sane_values(trained):
@@ -81,14 +41,13 @@ def test_eval_json_has_the_contract_keys_and_sane_values(trained):
 
 
 @pytest.mark.filterwarnings("ignore:.*isinstance.treespec")
-def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, monkeypatch, tmp_path):
+def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, compose, tmp_path):
     import lightning as L
     from hydra.utils import instantiate
 
     from motion_rvq.eval import run_eval
     from motion_rvq.module import RVQVAEModule
 
-    monkeypatch.setenv("MOTION_RVQ_DATA_DIR", str(trained["data"]))
     ours = run_eval(compose("eval", "data=synthetic", f"ckpt_path={trained['ckpt']}", "split=val",
                             "repeats=1"), tmp_path)  # fmt: skip
     ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
@@ -104,11 +63,13 @@ def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, monkeypatch, tm
         assert ours["mpjpe_mm_by_depth"][k - 1] == pytest.approx(theirs[f"val/mpjpe_mm_depth{k}"], rel=1e-4)
 
 
-def test_eval_normalises_with_the_checkpoints_statistics_not_the_datas(trained, monkeypatch, tmp_path):
+def test_eval_normalises_with_the_checkpoints_statistics_not_the_datas(
+    trained, compose, monkeypatch, tmp_path
+):
     from motion_rvq.eval import run_eval
 
     data = tmp_path / "data"
-    shutil.copytree(trained["data"], data)
+    shutil.copytree(trained["data"] / "synthetic", data / "synthetic")
     stats = data / "synthetic"
     np.save(stats / "Mean.npy", np.load(stats / "Mean.npy") + 0.5)
     np.save(stats / "Std.npy", np.load(stats / "Std.npy") * 3.0)
@@ -177,24 +138,28 @@ def test_a_state_dict_that_does_not_fit_the_config_lists_the_keys(trained, tmp_p
         load_tokenizer(bad)
 
 
-def test_missing_ckpt_path_is_a_clear_error(trained, tmp_path):
+def test_missing_ckpt_path_is_a_clear_error(trained, compose, commands, tmp_path):
     from motion_rvq.eval import EvalConfigError, run_eval
 
     with pytest.raises(EvalConfigError, match="ckpt_path is required"):
         run_eval(compose("eval", "data=synthetic"), tmp_path)
     missing = tmp_path / "nowhere.ckpt"
-    proc = run("eval", "data=synthetic", f"ckpt_path={missing}", f"hydra.run.dir={tmp_path / 'e'}",
-               data_dir=trained["data"])  # fmt: skip
+    proc = commands("motion-rvq-eval", "data=synthetic", f"ckpt_path={missing}", check=False)
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(missing) in lines[0] and "does not exist" in lines[0]
 
 
-def test_a_truncated_checkpoint_gives_one_line_naming_the_file(trained, tmp_path):
+def test_a_truncated_checkpoint_gives_one_line_naming_the_file(trained, commands, tmp_path):
     truncated = tmp_path / "truncated.ckpt"
     truncated.write_bytes(trained["ckpt"].read_bytes()[:1000])
-    proc = run("tokenize", "data=synthetic", f"ckpt_path={truncated}", f"out_dir={tmp_path / 'o'}",
-               f"hydra.run.dir={tmp_path / 't'}", data_dir=trained["data"])  # fmt: skip
+    proc = commands(
+        "motion-rvq-tokenize",
+        "data=synthetic",
+        f"ckpt_path={truncated}",
+        f"out_dir={tmp_path / 'o'}",
+        check=False,
+    )
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(truncated) in lines[0] and "cannot be read" in lines[0]

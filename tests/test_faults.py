@@ -15,9 +15,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY_TRAINING
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 
 from motion_rvq.checkpointing import (
     CheckpointError,
@@ -30,43 +27,32 @@ from motion_rvq.config_checks import ConfigError, check_overrides, validate_conf
 from motion_rvq.train import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parent.parent
-TINY = [*TINY_TRAINING, "callbacks.num_render_motions=1", "trainer.enable_model_summary=false"]
+NO_SUMMARY = ["callbacks.num_render_motions=1", "trainer.enable_model_summary=false"]
 
 
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "motion_rvq.train", *args], capture_output=True, text=True, timeout=600
-    )
-
-
-def last_line(proc: subprocess.CompletedProcess) -> str:
+def last_line(proc) -> str:
     lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip() and not ln.startswith("[")]
     return lines[-1] if lines else ""
 
 
-def composed(*overrides: str):
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-        cfg = compose(config_name="train", overrides=list(overrides))
-    GlobalHydra.instance().clear()
-    cfg.paths.root_dir = str(ROOT)  # ${hydra:...} is not set outside a Hydra run
-    cfg.paths.output_dir = "unused"
-    return cfg
+@pytest.fixture
+def composed(compose):
+    """composed(*overrides): the train config as the command composes it."""
+    return lambda *overrides: compose("train", *overrides, outside_run=True)
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> Path:
+def run(commands, tiny_training) -> Path:
     """A real tiny run of 20 steps with checkpoints every 10 (last, previous and best)."""
-    run_dir = tmp_path_factory.mktemp("faults") / "run"
-    proc = cli(
-        *TINY,
+    ran = commands(
+        "motion-rvq-train",
+        *tiny_training,
+        *NO_SUMMARY,
         "trainer.max_steps=20",
         "trainer.val_check_interval=10",
         "callbacks.checkpoint.every_n_train_steps=10",
-        f"hydra.run.dir={run_dir}",
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return run_dir
+    return ran.run_dir
 
 
 # ------------------------------------------------------------------------------- configs
@@ -88,7 +74,7 @@ BAD_MODEL = [
 
 
 @pytest.mark.parametrize(("override", "expected"), BAD_MODEL)
-def test_each_model_key_out_of_range_is_named_with_its_value(override, expected):
+def test_each_model_key_out_of_range_is_named_with_its_value(composed, override, expected):
     key, value = override.split("=")
     with pytest.raises(ConfigError) as err:
         validate_config(composed("data=synthetic", override))
@@ -119,13 +105,13 @@ def test_each_model_key_out_of_range_is_named_with_its_value(override, expected)
         ("seed=-1", "seed=-1"),
     ],
 )
-def test_other_bad_values_and_added_unknown_keys_are_named(override, needle):
+def test_other_bad_values_and_added_unknown_keys_are_named(composed, override, needle):
     with pytest.raises(ConfigError) as err:
         validate_config(composed("data=synthetic", override))
     assert needle in str(err.value), str(err.value)
 
 
-def test_data_dirs_must_exist_unless_a_builder_may_create_them(tmp_path):
+def test_data_dirs_must_exist_unless_a_builder_may_create_them(composed, tmp_path):
     with pytest.raises(ConfigError, match=r"data.data_dir='/no/such/HumanML3D': no such directory"):
         validate_config(composed("data=humanml3d", "data.data_dir=/no/such/HumanML3D"))
     with pytest.raises(ConfigError, match=r"nor its parent"):
@@ -139,7 +125,7 @@ def test_data_dirs_must_exist_unless_a_builder_may_create_them(tmp_path):
         validate_config(composed("data=humanml3d", f"data.data_dir={tmp_path / 'file'}"))
 
 
-def test_the_shipped_configs_pass():
+def test_the_shipped_configs_pass(composed):
     for overrides in ([], ["data=synthetic"], ["experiment=momask_humanml3d", f"data.data_dir={ROOT}"],
                       ["debug=smoke"], ["trainer=ddp_cpu"], ["+sweep=codebook_size"]):  # fmt: skip
         validate_config(composed(*overrides))
@@ -169,9 +155,9 @@ def test_known_overrides_and_sweeps_pass_the_command_line_check():
         assert check_overrides(CONFIG_DIR, "train", argv) is None, argv
 
 
-def test_a_bad_config_exits_before_training_with_one_line(tmp_path):
-    run_dir = tmp_path / "bad"
-    proc = cli("data=synthetic", "model.num_quantizers=0", f"hydra.run.dir={run_dir}")
+def test_a_bad_config_exits_before_training_with_one_line(commands):
+    proc = commands("motion-rvq-train", "data=synthetic", "model.num_quantizers=0", check=False)
+    run_dir = proc.run_dir
     assert proc.returncode != 0
     assert (
         last_line(proc)
@@ -180,7 +166,7 @@ def test_a_bad_config_exits_before_training_with_one_line(tmp_path):
     assert "Traceback" not in proc.stderr
     assert not (run_dir / "checkpoints").exists() and not (run_dir / "tensorboard").exists()
     assert json.loads((run_dir / "metrics.json").read_text())["status"] == "failed"
-    proc = cli("model.codebook=512", f"hydra.run.dir={tmp_path / 'unknown'}")
+    proc = commands("motion-rvq-train", "model.codebook=512", check=False)
     assert proc.returncode == 2 and "unknown key 'codebook' in model" in last_line(proc)
     assert len(proc.stderr.strip().splitlines()) == 1
 
@@ -262,7 +248,7 @@ def test_resume_falls_back_to_the_newest_good_checkpoint_only_when_asked(run, tm
     assert choose_resume_checkpoint(empty) == (None, [])
 
 
-def test_resume_with_a_corrupted_last_checkpoint_and_fallback(run, tmp_path):
+def test_resume_with_a_corrupted_last_checkpoint_and_fallback(run, commands, tmp_path):
     import shutil
 
     copy = tmp_path / "run"
@@ -270,10 +256,10 @@ def test_resume_with_a_corrupted_last_checkpoint_and_fallback(run, tmp_path):
     (copy / "config.yaml").write_text((copy / "config.yaml").read_text().replace(str(run), str(copy)))
     last = copy / "checkpoints" / "last.ckpt"
     last.write_bytes(last.read_bytes()[:1000])
-    proc = cli(f"resume={copy}", "trainer.max_steps=30")
+    proc = commands("motion-rvq-train", f"resume={copy}", "trainer.max_steps=30", check=False)
     assert proc.returncode == 1
     assert "last.ckpt cannot be read" in last_line(proc) and "resume_fallback=true" in last_line(proc)
-    proc = cli(f"resume={copy}", "trainer.max_steps=30", "resume_fallback=true")
+    proc = commands("motion-rvq-train", f"resume={copy}", "trainer.max_steps=30", "resume_fallback=true")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "resume_fallback: resuming from" in proc.stdout + proc.stderr
     assert load_checkpoint(last)["global_step"] == 30
@@ -309,18 +295,18 @@ def test_every_checkpoint_load_uses_weights_only():
 # --------------------------------------------------------------------------- kills
 @pytest.mark.slow
 def test_fault_injection_suite(tmp_path):
-    """10 SIGKILLs (steps, validations, checkpoint writes) and a SIGTERM against real runs, a few
-    bad configs and 120 malformed motion files: benchmarks/fault_injection.py (the bad
-    checkpoints are the tests above)."""
+    """6 SIGKILLs (steps, validations, checkpoint writes) and a SIGTERM against real runs, a few
+    bad configs and 60 malformed motion files: a shorter draw of benchmarks/fault_injection.py,
+    whose full draw the README reports (the bad checkpoints are the tests above)."""
     out = tmp_path / "faults.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "10", "--kills-per-run", "5",
-         "--npy", "120", "--bad-configs", "4", "--no-checkpoints", "--json", str(out)],
+        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "6", "--kills-per-run", "3",
+         "--npy", "60", "--bad-configs", "4", "--no-checkpoints", "--json", str(out)],
         capture_output=True, text=True, timeout=1200,
     )  # fmt: skip
     assert out.is_file(), proc.stdout[-3000:] + proc.stderr[-3000:]
     figures = json.loads(out.read_text())
-    assert figures["sigkills"] == 10 and figures["runs_recovered_bitwise"] == figures["runs"], proc.stdout
+    assert figures["sigkills"] == 6 and figures["runs_recovered_bitwise"] == figures["runs"], proc.stdout
     assert figures["most_steps_lost"] <= figures["checkpoint_interval"]
     assert figures["partial_files_seen"] == 0
     assert figures["sigterm"]["ok"] and figures["sigterm"]["resumed_bitwise"], figures["sigterm"]

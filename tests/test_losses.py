@@ -38,7 +38,7 @@ def test_masked_terms_are_true_means_over_real_frames():
     torch.testing.assert_close(parts["global"], groot.mean())
 
 
-def test_the_loss_gradient_is_zero_at_padded_frames():
+def test_the_loss_gradient_is_zero_at_padded_frames_and_the_true_means_gradient_elsewhere():
     recon = torch.randn(2, 6, 10, requires_grad=True)
     target = torch.randn(2, 6, 10)
     mask = torch.ones(2, 10, dtype=torch.bool)
@@ -46,7 +46,26 @@ def test_the_loss_gradient_is_zero_at_padded_frames():
     total, _ = compute_rvq_loss(recon, target, torch.tensor(0.3), mask=mask)
     total.backward()
     assert float(recon.grad[0, :, 7:].abs().max()) == 0.0
-    assert float(recon.grad[0, :, :7].abs().min()) >= 0.0 and float(recon.grad[0, :, :7].abs().max()) > 0
+    # the gradient of the same loss written out over the real frames only (7 + 10 frames)
+    ref = recon.detach().clone().requires_grad_(True)
+    real = [ref[0, :, :7], ref[1]]
+    goal = [target[0, :, :7], target[1]]
+    rec = torch.cat(
+        [F.smooth_l1_loss(r, t, reduction="none") for r, t in zip(real, goal, strict=True)], 1
+    ).mean()
+    glob = torch.cat(
+        [F.smooth_l1_loss(r[:4], t[:4], reduction="none") for r, t in zip(real, goal, strict=True)], 1
+    ).mean()
+    vel = torch.cat(
+        [
+            F.smooth_l1_loss(r.diff(dim=1), t.diff(dim=1), reduction="none")
+            for r, t in zip(real, goal, strict=True)
+        ],
+        1,
+    ).mean()
+    (rec + 1.5 * glob + 2.0 * vel + 0.02 * 0.3).backward()
+    torch.testing.assert_close(recon.grad, ref.grad)
+    assert float(recon.grad[0, :, :7].abs().max()) > 0
 
 
 def test_mismatched_shapes_are_rejected():

@@ -38,7 +38,7 @@ from datamodules.dataset import (
 FUZZ = settings(
     derandomize=True,
     database=None,
-    deadline=2000,  # ms per example; a real hang is cut by time_limit
+    deadline=None,  # no timing in the suite (a loaded 2-core machine is slow); a hang is cut by time_limit
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
 NAME = "fuzzed.npy"
@@ -47,8 +47,8 @@ OTHERS = ["<i4", "|u1", "|b1", "<c8", ">c16", "<U3", "|S3", "<M8[s]", "<m8[ms]",
 
 
 @contextlib.contextmanager
-def time_limit(seconds: float = 10.0):
-    """Fail an example that takes `seconds` (a hang never reaches hypothesis's deadline check)."""
+def time_limit(seconds: float = 60.0):
+    """Fail an example that takes `seconds`: a guard against a hang, far above any real example (no deadline)."""
 
     def hang(*_):
         raise TimeoutError(f"an example took over {seconds} s: the reader hangs")
@@ -103,14 +103,15 @@ def with_header(data: bytes, text: bytes, length: int | None = None) -> bytes:
     return data[:8] + length.to_bytes(field, "little") + text + data[offset:]
 
 
-def float_elements(dtype: str) -> st.SearchStrategy[float]:
+def float_elements(dtype: str, low: float | None = None) -> st.SearchStrategy[float]:
     bound = min(1e6, float(np.finfo(dtype).max))
-    return st.floats(-bound, bound, width=8 * np.dtype(dtype).itemsize)
+    return st.floats(-bound if low is None else low, bound, width=8 * np.dtype(dtype).itemsize)
 
 
 @st.composite
-def arrays(draw, shapes: st.SearchStrategy[tuple[int, ...]]) -> np.ndarray:
-    """A small array of any dtype, with NaN/Inf (or a float64 beyond float32) injected at times."""
+def arrays(draw, shapes: st.SearchStrategy[tuple[int, ...]], low: float | None = None) -> np.ndarray:
+    """A small array of any dtype, with NaN/Inf (or a float64 beyond float32) injected at times;
+    its float values >= `low` when given (e.g. a valid Std.npy is positive)."""
     kind = draw(st.sampled_from(["float"] * 4 + ["other", "object"]))
     if kind == "object":
         items = draw(st.lists(st.one_of(st.integers(), st.text(max_size=3), st.just({"a": 1})), max_size=4))
@@ -118,7 +119,7 @@ def arrays(draw, shapes: st.SearchStrategy[tuple[int, ...]]) -> np.ndarray:
         array[:] = items
         return array
     dtype = draw(st.sampled_from(FLOATS if kind == "float" else OTHERS))
-    elements = float_elements(dtype) if kind == "float" else None
+    elements = float_elements(dtype, low) if kind == "float" else None
     array = draw(hnp.arrays(np.dtype(dtype), draw(shapes), elements=elements))
     if kind == "float" and array.size and draw(st.booleans()):
         bad = [np.nan, np.inf, -np.inf] + ([1e39] if np.dtype(dtype).itemsize == 8 else [])
@@ -170,9 +171,12 @@ def header_dicts(draw, data: bytes) -> bytes:
 
 
 @st.composite
-def malformed_npy(draw, shapes: st.SearchStrategy[tuple[int, ...]] = ANY_SHAPES) -> bytes:
-    """np.save output of a random array, its header and then its bytes mutated (or not)."""
-    data = npy_bytes(draw(arrays(shapes)))
+def malformed_npy(
+    draw, shapes: st.SearchStrategy[tuple[int, ...]] = ANY_SHAPES, low: float | None = None
+) -> bytes:
+    """np.save output of a random array (floats >= `low` when given), its header and then its
+    bytes mutated (or not)."""
+    data = npy_bytes(draw(arrays(shapes, low)))
     field, offset = header_span(data)
     header = draw(st.sampled_from(["keep"] * 3 + ["dict", "text", "absurd", "length", "version"]))
     if header == "dict":
@@ -295,19 +299,36 @@ def test_setup_names_a_fuzzed_file_or_skips_it_and_keeps_the_good_ones(fuzz_root
             assert sorted(dm.dataset("train").names) == sorted(good)
 
 
-@settings(FUZZ, max_examples=25)
-@given(data=malformed_npy(st.tuples(st.sampled_from([D, D, 5]))))
+@settings(FUZZ, max_examples=40)  # about one in ten is a valid Std.npy
+@given(data=malformed_npy(st.tuples(st.sampled_from([D, D, 5])), low=0.5))
 def test_setup_names_a_fuzzed_std_file(fuzz_root, data):
-    (fuzz_root / "new_joint_vecs" / NAME).write_bytes(npy_bytes(np.ones((50, D), np.float32)))
-    np.save(fuzz_root / "Mean.npy", np.zeros(D, np.float32))
+    motion = np.random.default_rng(0).normal(size=(50, D)).astype(np.float32)
+    (fuzz_root / "new_joint_vecs" / NAME).write_bytes(npy_bytes(motion))
+    mean = np.linspace(-1.0, 1.0, D, dtype=np.float32)
+    np.save(fuzz_root / "Mean.npy", mean)
     (fuzz_root / "Std.npy").write_bytes(data)
-    with time_limit():
-        try:
-            MotionDataModule(data_dir=fuzz_root, feature_dim=D, min_length=1).setup("fit")
-        except MotionDataError as e:
-            assert str(e).startswith(f"{fuzz_root / 'Std.npy'} ") and "\n" not in str(e), str(e)
-    (fuzz_root / "Mean.npy").unlink()
-    (fuzz_root / "Std.npy").unlink()
+    try:
+        with time_limit():
+            try:
+                dm = MotionDataModule(data_dir=fuzz_root, feature_dim=D, min_length=1, mode="motion")
+                dm.setup("fit")
+            except MotionDataError as e:
+                assert str(e).startswith(f"{fuzz_root / 'Std.npy'} ") and "\n" not in str(e), str(e)
+                return
+        # accepted: a (D,) float file of finite positive entries, used as written, on every motion
+        written = np.load(fuzz_root / "Std.npy", allow_pickle=False)
+        assert written.shape == (D,) and written.dtype.kind == "f"
+        std = written.astype(np.float32)
+        assert np.isfinite(std).all() and (std > 0).all()
+        np.testing.assert_array_equal(dm.std.numpy(), std)
+        np.testing.assert_array_equal(dm.mean.numpy(), mean)
+        train = dm.dataset("train")
+        item = train[list(train.names).index(NAME.removesuffix(".npy"))]  # whole: 50 frames < max_length
+        assert item["length"] == 50
+        np.testing.assert_allclose(item["motion"].numpy(), (motion - mean) / std, rtol=1e-5, atol=1e-6)
+    finally:
+        (fuzz_root / "Mean.npy").unlink()
+        (fuzz_root / "Std.npy").unlink()
 
 
 # ---------------------------------------------------------------------- each case by name
@@ -426,7 +447,7 @@ def test_the_pickle_guard_catches_unpickling_and_object_arrays_are_refused_witho
 def test_a_missing_or_special_file_is_named_and_never_opened_blocking(tmp_path):
     fifo = tmp_path / "fifo.npy"
     os.mkfifo(fifo)
-    with time_limit(5):
+    with time_limit():  # opening a FIFO for reading would block forever
         assert check_motion_file(fifo) == "is not a regular file, expected a .npy file"
     assert check_motion_file(tmp_path / "nope.npy") == "does not exist"
     with pytest.raises(BadMotionFile, match=r"nope\.npy does not exist"):

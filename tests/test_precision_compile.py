@@ -8,7 +8,6 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
-from conftest import TINY_TRAINING
 
 from datamodules import MotionDataModule
 from motion_rvq.module import RVQVAEModule
@@ -96,15 +95,11 @@ def test_a_bf16_mixed_fit_keeps_the_quantizer_float32_and_the_losses_finite(data
         assert torch.isfinite(metrics[key]), key
 
 
-def test_trainer_gpu_accepts_bf16_mixed_and_32_true():
-    from hydra import compose, initialize_config_dir
+def test_trainer_gpu_accepts_bf16_mixed_and_32_true(compose, tiny_training):
     from omegaconf import OmegaConf
 
-    from motion_rvq.train import CONFIG_DIR
-
     for precision in ("bf16-mixed", "32-true"):
-        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-            cfg = compose("train", ["trainer=gpu", f"trainer.precision={precision}", *TINY_TRAINING])
+        cfg = compose("train", "trainer=gpu", f"trainer.precision={precision}", *tiny_training)
         kwargs = OmegaConf.to_container(cfg.trainer, resolve=True)
         assert kwargs["precision"] == precision and kwargs["accelerator"] == "gpu"
         kwargs["accelerator"] = "cpu"  # no GPU here: the rest of trainer=gpu builds a Trainer as it is

@@ -19,17 +19,37 @@ def set_codebook(vq: VectorQuantizer, codes: torch.Tensor) -> None:
 
 
 def test_first_training_batch_initialises_the_codebook_from_its_vectors():
-    vq = VectorQuantizer(dim=4, num_embeddings=8, dead_code_threshold=0.0)
+    decay = 0.5
+    vq = VectorQuantizer(dim=4, num_embeddings=8, decay=decay, dead_code_threshold=0.0)
     x = torch.randn(32, 4)
+    z = torch.cat([as_steps(x), torch.full((1, 4, 5), 1000.0)], dim=2)  # 5 padded steps after the 32
+    mask = torch.arange(37).lt(32).unsqueeze(0)
+    vq.eval()
+    vq(z, mask)  # eval never initialises
     assert not bool(vq.initialized)
     vq.train()
-    vq(as_steps(x))
+    q, idx, _ = vq(z, mask)
     assert bool(vq.initialized)
-    before = vq.codebook.clone()
-    vq.initialize_from(x)  # the sampled codes are rows of x
-    for code in vq.codebook:
-        assert (x - code).abs().sum(1).min() < 1e-6
-    assert not torch.equal(before, torch.zeros_like(before))
+    idx = idx[0, :32]
+    # the forward returns the codes of the codebook it assigned with: the one just drawn
+    codes = q[0, :, :32].t()
+    # undo the EMA step of this forward (decay 0.5, exact in float32): the codebook it started from
+    sums = torch.zeros(8, 4).index_add_(0, idx, x)
+    counts = torch.bincount(idx, minlength=8).float()
+    torch.testing.assert_close(vq.cluster_size, decay * 1.0 + (1 - decay) * counts)  # unit counts at init
+    drawn = (vq.embed_sum - (1 - decay) * sums) / decay
+    for row in drawn:  # every code is one of this batch's real vectors, none a padded one
+        assert float((x - row).abs().sum(1).min()) < 1e-5
+    torch.testing.assert_close(codes, drawn[idx], rtol=0, atol=1e-5)
+    assert torch.equal(idx, ((x[:, None] - drawn[None]) ** 2).sum(-1).argmin(1))
+    # the next training batch updates the EMA statistics; it does not draw the codebook again
+    size, embed_sum = vq.cluster_size.clone(), vq.embed_sum.clone()
+    x2 = torch.randn(32, 4) + 50.0
+    _, idx2, _ = vq(as_steps(x2))
+    counts2 = torch.bincount(idx2[0], minlength=8).float()
+    torch.testing.assert_close(vq.cluster_size, decay * size + (1 - decay) * counts2)
+    sums2 = torch.zeros(8, 4).index_add_(0, idx2[0], x2)
+    torch.testing.assert_close(vq.embed_sum, decay * embed_sum + (1 - decay) * sums2)
 
 
 def test_ema_update_follows_decay_and_laplace_smoothing():

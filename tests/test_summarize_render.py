@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -129,33 +128,18 @@ def test_summarize_imports_nothing_of_the_model_or_torch():
 
 
 @pytest.fixture(scope="module")
-def real_sweep(tmp_path_factory) -> Path:
-    """A real two-job sweep through the training command (num_quantizers=1,2)."""
+def real_sweep(commands, tmp_path_factory) -> Path:
+    """A real two-job sweep through the training command (num_quantizers=1,2), on a synthetic set
+    of its own size, so in a data directory of its own."""
     root = tmp_path_factory.mktemp("real")
     sweep = root / "sweep"
-    env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(root / "data")}
-    cmd = [
-        sys.executable,
-        "-m",
-        "motion_rvq.train",
-        "-m",
-        *TINY,
-        "model.num_quantizers=1,2",
-        f"hydra.sweep.dir={sweep}",
-    ]
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env, cwd=root)
-    assert result.returncode == 0, result.stderr[-3000:]
+    env = {"MOTION_RVQ_DATA_DIR": str(root / "data")}
+    commands("motion-rvq-train", "-m", *TINY, "model.num_quantizers=1,2", f"hydra.sweep.dir={sweep}", env=env)
     return sweep
 
 
-def test_a_real_sweep_is_summarised_end_to_end(real_sweep):
-    result = subprocess.run(
-        [sys.executable, "-m", "motion_rvq.summarize", str(real_sweep)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stderr
+def test_a_real_sweep_is_summarised_end_to_end(real_sweep, commands):
+    commands("motion-rvq-summarize", str(real_sweep))
     rows = read_csv(real_sweep / "summary.csv")
     assert [(r["job"], r["model.num_quantizers"], r["status"]) for r in rows] == [
         ("0", "1", "completed"),
@@ -235,7 +219,8 @@ def test_a_file_that_is_not_npy_is_named(tmp_path, capsys):
 
 
 def test_ground_truth_beside_reconstruction_and_decoded_tokens(real_sweep, tmp_path):
-    inference = pytest.importorskip("motion_rvq.inference")
+    from motion_rvq import inference  # the project's own module: a broken import fails the test
+
     ckpt = real_sweep / "1" / "checkpoints" / "last.ckpt"
     data_dir = real_sweep.parent / "data" / "synthetic"
     name = (data_dir / "val.txt").read_text().split()[0]

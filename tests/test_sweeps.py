@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,18 +14,15 @@ import pytest
 TINY = ["debug=smoke", "callbacks.progress_bar=none"]
 
 
+def sweep_args(sweep_dir: Path, *overrides: str) -> list[str]:
+    return ["-m", *TINY, *overrides, f"hydra.sweep.dir={sweep_dir}"]
+
+
 @pytest.fixture(scope="module")
-def env(tmp_path_factory) -> dict[str, str]:
-    return {**os.environ, "MOTION_RVQ_DATA_DIR": str(tmp_path_factory.mktemp("data"))}
-
-
-def sweep_cmd(sweep_dir: Path, *overrides: str) -> list[str]:
-    return [sys.executable, "-m", "motion_rvq.train", "-m", *TINY, *overrides, f"hydra.sweep.dir={sweep_dir}"]
-
-
-def sweep(env: dict[str, str], sweep_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        sweep_cmd(sweep_dir, *overrides), capture_output=True, text=True, timeout=600, env=env
+def sweep(commands):
+    """sweep(sweep_dir, *overrides): `motion-rvq-train -m` run to the end (any exit code)."""
+    return lambda sweep_dir, *overrides: commands(
+        "motion-rvq-train", *sweep_args(sweep_dir, *overrides), check=False
     )
 
 
@@ -34,9 +30,9 @@ def statuses(sweep_dir: Path) -> dict[str, dict]:
     return {p.parent.name: json.loads(p.read_text()) for p in sorted(sweep_dir.glob("*/metrics.json"))}
 
 
-def test_a_2x2_sweep_leaves_four_completed_job_dirs(tmp_path, env):
+def test_a_2x2_sweep_leaves_four_completed_job_dirs(tmp_path, sweep):
     proc = sweep(
-        env, tmp_path / "sw", "trainer.max_steps=4", "model.num_quantizers=1,2", "model.num_embeddings=16,32"
+        tmp_path / "sw", "trainer.max_steps=4", "model.num_quantizers=1,2", "model.num_embeddings=16,32"
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     jobs = statuses(tmp_path / "sw")
@@ -45,8 +41,8 @@ def test_a_2x2_sweep_leaves_four_completed_job_dirs(tmp_path, env):
     assert "4 of 4 jobs completed" in proc.stdout
 
 
-def test_a_failing_job_is_recorded_the_others_complete_and_the_sweep_exits_non_zero(tmp_path, env):
-    proc = sweep(env, tmp_path / "sw", "trainer.max_steps=4", "model.num_embeddings=1,16,32")
+def test_a_failing_job_is_recorded_the_others_complete_and_the_sweep_exits_non_zero(tmp_path, sweep):
+    proc = sweep(tmp_path / "sw", "trainer.max_steps=4", "model.num_embeddings=1,16,32")
     assert proc.returncode != 0
     jobs = statuses(tmp_path / "sw")
     assert [jobs[j]["status"] for j in ("0", "1", "2")] == ["failed", "completed", "completed"]
@@ -55,7 +51,9 @@ def test_a_failing_job_is_recorded_the_others_complete_and_the_sweep_exits_non_z
 
 
 @pytest.mark.slow
-def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinished_one(tmp_path, env):
+def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinished_one(
+    tmp_path, sweep, commands
+):
     sw = tmp_path / "sw"
     args = (
         "trainer.max_steps=40",
@@ -63,11 +61,12 @@ def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinish
         "callbacks.checkpoint.every_n_train_steps=2",
         "model.num_quantizers=1,2",
     )
-    proc = subprocess.Popen(
-        sweep_cmd(sw, *args),
+    proc = commands.popen(
+        "motion-rvq-train",
+        *sweep_args(sw, *args),
+        cwd=tmp_path / "cwd",
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
-        env=env,
         start_new_session=True,
     )
     deadline = time.time() + 300
@@ -82,7 +81,7 @@ def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinish
     assert first["0"]["status"] == "completed" and first.get("1", {}).get("status") != "completed"
     done_mtime = (sw / "0" / "metrics.json").stat().st_mtime_ns
 
-    again = sweep(env, sw, *args)
+    again = sweep(sw, *args)
     assert again.returncode == 0, again.stderr[-2000:]
     assert "0 is already completed; skipped" in again.stdout
     assert "resuming the unfinished job" in again.stdout
@@ -91,12 +90,12 @@ def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinish
     assert final["1"]["status"] == "completed" and final["1"]["step"] == 40
 
 
-def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, env):
+def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, sweep):
     sw = tmp_path / "sw"
-    first = sweep(env, sw, "trainer.max_steps=3", "model.num_embeddings=16")
+    first = sweep(sw, "trainer.max_steps=3", "model.num_embeddings=16")
     assert first.returncode == 0, first.stderr[-2000:]
     before = (sw / "0" / "checkpoints" / "last.ckpt").read_bytes()
-    other = sweep(env, sw, "trainer.max_steps=3", "model.num_embeddings=32")
+    other = sweep(sw, "trainer.max_steps=3", "model.num_embeddings=32")
     assert other.returncode != 0
     assert "already holds a run of another config" in other.stderr
     assert "model.num_embeddings: saved 16, given 32" in other.stderr
@@ -105,20 +104,19 @@ def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, env):
 
 
 @pytest.mark.slow
-def test_the_joblib_launcher_runs_the_jobs_in_parallel_processes(tmp_path, env):
-    proc = sweep(env, tmp_path / "sw", "trainer.max_steps=3", "model.num_quantizers=1,2", "+launcher=joblib")
+def test_the_joblib_launcher_runs_the_jobs_in_parallel_processes(tmp_path, sweep):
+    proc = sweep(tmp_path / "sw", "trainer.max_steps=3", "model.num_quantizers=1,2", "+launcher=joblib")
     assert proc.returncode == 0, proc.stderr[-2000:]
     jobs = statuses(tmp_path / "sw")
     assert sorted(jobs) == ["0", "1"] and all(m["status"] == "completed" for m in jobs.values())
 
 
 @pytest.mark.slow
-def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_ranks(tmp_path, env):
+def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_ranks(tmp_path, sweep):
     """trainer=ddp starts the other ranks as new processes of the command; under -m they must
     run their job, not the sweep again (the Hydra multirun + Lightning ddp conflict), and a job
     that fails on its ranks is recorded without taking the sweep down or hanging it."""
     proc = sweep(
-        env,
         tmp_path / "sw",
         "trainer=ddp",
         "trainer.accelerator=cpu",
@@ -138,26 +136,23 @@ def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_r
 
 
 @pytest.mark.slow
-def test_trainer_ddp_cpu_runs_resumes_and_sweeps_with_one_dir_per_run(tmp_path, env):
+def test_trainer_ddp_cpu_runs_resumes_and_sweeps_with_one_dir_per_run(tmp_path, sweep, commands):
     """Two gloo processes (ddp_spawn): one run dir with one metrics.json and one last.ckpt, a
     resumed run that continues to the new max_steps, and a 2-job sweep with 2 job dirs."""
     import torch
 
-    run = tmp_path / "runs" / "ddp"
-    base = [sys.executable, "-m", "motion_rvq.train", *TINY, "trainer=ddp_cpu"]
-    first = subprocess.run([*base, "trainer.max_steps=4", f"hydra.run.dir={run}"],
-                           capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    first = commands("motion-rvq-train", *TINY, "trainer=ddp_cpu", "trainer.max_steps=4", check=False)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert [p.name for p in (tmp_path / "runs").iterdir()] == ["ddp"]
+    run = first.run_dir
+    assert list((first.cwd / "outputs").glob("*/*")) == [run]  # one run dir, none from the other rank
     assert json.loads((run / "metrics.json").read_text())["step"] == 4
     assert sorted(p.name for p in (run / "checkpoints").glob("last*.ckpt")) == ["last.ckpt"]
-    resumed = subprocess.run([sys.executable, "-m", "motion_rvq.train", f"resume={run}", "trainer.max_steps=8"],
-                             capture_output=True, text=True, timeout=600, env=env)  # fmt: skip
+    resumed = commands("motion-rvq-train", f"resume={run}", "trainer.max_steps=8", check=False)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["status"] == "completed" and metrics["step"] == 8
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 8
-    proc = sweep(env, tmp_path / "sw", "trainer=ddp_cpu", "trainer.max_steps=3", "model.num_embeddings=16,32")
+    proc = sweep(tmp_path / "sw", "trainer=ddp_cpu", "trainer.max_steps=3", "model.num_embeddings=16,32")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert sorted(p.name for p in (tmp_path / "sw").iterdir() if p.is_dir()) == ["0", "1"]
     assert all(m["status"] == "completed" for m in statuses(tmp_path / "sw").values())

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datamodules import builders, demo, synthetic
+from datamodules import MotionDataModule, builders, demo, synthetic
 from datamodules.builders import build, expected_manifest, is_complete, read_manifest
 from datamodules.demo import (
     build_demo_dataset,
@@ -315,6 +315,18 @@ def test_demo_build_writes_the_humanml3d_layout_split_by_clip(demo_dir):
     short = {n for n, t in lengths.items() if t < 40}
     assert {clip_of(n) for n in short} == {"kick"}  # kept whole; the datamodule's min_length decides
     assert max(lengths.values()) <= 196
+    # what the README states: 130 motions (train 104 / val 16 / test 10) on disk; the only ones
+    # under 40 frames are the kick and its mirror (30 feature frames), both in train, which the
+    # loader's 40 <= T < 200 filter drops: training sees 102 motions, val and test all of theirs
+    assert {split: len(names) for split, names in splits.items()} == {"train": 104, "val": 16, "test": 10}
+    features = {n: t - 1 for n, t in lengths.items()}
+    assert {n: features[n] for n in short} == {"kick_00": 30, "Mkick_00": 30}
+    assert short <= set(splits["train"])
+    assert min(t for n, t in features.items() if n not in short) >= 40 and max(features.values()) < 196
+    dm = MotionDataModule(data_dir=demo_dir, batch_size=4)
+    dm.setup("fit")
+    assert sorted(dm.dataset("train").names) == sorted(set(splits["train"]) - short)
+    assert sorted(dm.dataset("val").names) == sorted(splits["val"])
 
 
 def test_synthetic_build_writes_the_humanml3d_layout_with_seeded_splits(tmp_path):

@@ -4,32 +4,22 @@ from __future__ import annotations
 
 import glob
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import TINY_TRAINING
-
-TINY = [*TINY_TRAINING, "callbacks.num_render_motions=1"]
 
 
-def cli(*args: str, data_dir: Path | None = None) -> subprocess.CompletedProcess:
-    """`python -m motion_rvq.train ARGS`, with the data cache in `data_dir` when given."""
-    env = {**os.environ, "MOTION_RVQ_DATA_DIR": str(data_dir)} if data_dir is not None else None
-    cmd = [sys.executable, "-m", "motion_rvq.train", *args]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+@pytest.fixture(scope="module")
+def train(commands, tiny_training):
+    """train(*overrides, steps=12, check=True, cwd=None) -> the finished `motion-rvq-train` run,
+    tiny, from an empty directory (`.run_dir` is where it wrote)."""
 
+    def run(*overrides: str, steps: int = 12, check: bool = True, cwd: Path | None = None):
+        tiny = [*tiny_training, "callbacks.num_render_motions=1", f"trainer.max_steps={steps}"]
+        return commands("motion-rvq-train", *tiny, *overrides, check=check, cwd=cwd)
 
-def train(
-    run_dir: Path, *overrides: str, steps: int = 12, check: bool = True, data_dir: Path | None = None
-) -> subprocess.CompletedProcess:
-    proc = cli(*TINY, f"trainer.max_steps={steps}", f"hydra.run.dir={run_dir}", *overrides, data_dir=data_dir)
-    if check and proc.returncode != 0:
-        raise AssertionError(f"training failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return proc
+    return run
 
 
 def state(run_dir: Path, name: str = "last.ckpt") -> dict:
@@ -59,21 +49,9 @@ def scalar_tags(run_dir: Path) -> tuple[set[str], set[str], set[str], set[str]]:
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("data")
-
-
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory, data_dir) -> tuple[Path, subprocess.CompletedProcess]:
-    run = tmp_path_factory.mktemp("smoke") / "run"
-    proc = train(
-        run,
-        "trainer.val_check_interval=6",
-        "callbacks.checkpoint.every_n_train_steps=6",
-        steps=12,
-        data_dir=data_dir,
-    )
-    return run, proc
+def smoke(train):
+    ran = train("trainer.val_check_interval=6", "callbacks.checkpoint.every_n_train_steps=6", steps=12)
+    return ran.run_dir, ran
 
 
 def test_a_smoke_training_writes_checkpoints_tensorboard_and_metrics(smoke):
@@ -100,7 +78,7 @@ def test_tensorboard_has_every_fixed_tag_histograms_image_and_hparams(smoke):
         "train/vel",
         "train/commit",
         "train/active_quantizers",
-        "lr",
+        "train/lr",  # the learning rate, logged with the train group
         "val/loss",
         "val/rec",
         "val/global",
@@ -145,20 +123,20 @@ def assert_same_run(a: Path, b: Path) -> None:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("first_steps", [16, 10])  # the end of an epoch (4 batches each) and mid-epoch
-def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(tmp_path, data_dir, first_steps):
-    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    train(straight, steps=24, data_dir=data_dir)
-    train(resumed, steps=first_steps, data_dir=data_dir)
-    train(resumed, f"ckpt_path={resumed / 'checkpoints' / 'last.ckpt'}", steps=24, data_dir=data_dir)
+def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, first_steps):
+    straight = train(steps=24).run_dir
+    first = train(steps=first_steps).run_dir
+    resumed = train(f"ckpt_path={first / 'checkpoints' / 'last.ckpt'}", steps=24).run_dir
     assert_same_run(straight, resumed)
 
 
 @pytest.mark.slow
-def test_resume_continues_in_the_run_dir_with_its_saved_config(tmp_path, data_dir):
-    run = tmp_path / "run"
-    train(run, "seed=3", steps=8, data_dir=data_dir)
+def test_resume_continues_in_the_run_dir_with_its_saved_config(train, commands):
+    run = train("seed=3", steps=8).run_dir
     events_before = len(glob.glob(str(run / "tensorboard" / "events.*")))
-    proc = cli(f"resume={run}", "trainer.max_steps=12", "callbacks.progress_bar=none", data_dir=data_dir)
+    proc = commands(
+        "motion-rvq-train", f"resume={run}", "trainer.max_steps=12", "callbacks.progress_bar=none"
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert metrics(run)["step"] == 12 and state(run)["global_step"] == 12
     saved_model = state(run)["hyper_parameters"]["model"]
@@ -166,17 +144,18 @@ def test_resume_continues_in_the_run_dir_with_its_saved_config(tmp_path, data_di
     assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
 
 
-def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, data_dir):
+def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.yaml").write_text("model:\n  num_embeddings: 32\n  decay: 0.99\nseed: 1\n")
-    proc = cli(
+    proc = commands(
+        "motion-rvq-train",
         f"resume={run}",
         "model.num_embeddings=64",
         "model.decay=0.9",
         "seed=1",
         "trainer.max_steps=99",
-        data_dir=data_dir,
+        check=False,
     )
     assert proc.returncode != 0
     assert "model.num_embeddings: saved 32, given 64" in proc.stderr
@@ -186,39 +165,24 @@ def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, data_dir):
 
 
 @pytest.mark.slow
-def test_the_same_seed_gives_the_same_metrics_and_another_seed_does_not(tmp_path, data_dir, smoke):
+def test_the_same_seed_gives_the_same_metrics_and_another_seed_does_not(train, smoke):
     run, _ = smoke
-    again, other = tmp_path / "again", tmp_path / "other"
-    train(
-        again,
-        "trainer.val_check_interval=6",
-        "callbacks.checkpoint.every_n_train_steps=6",
-        steps=12,
-        data_dir=data_dir,
-    )
-    train(
-        other,
-        "trainer.val_check_interval=6",
-        "callbacks.checkpoint.every_n_train_steps=6",
-        "seed=43",
-        steps=12,
-        data_dir=data_dir,
-    )
+    every_6 = ("trainer.val_check_interval=6", "callbacks.checkpoint.every_n_train_steps=6")
+    again = train(*every_6, steps=12).run_dir
+    other = train(*every_6, "seed=43", steps=12).run_dir
     assert metrics(again) == metrics(run)
     assert metrics(other)["val/mpjpe_mm"] != metrics(run)["val/mpjpe_mm"]
 
 
-def test_a_non_finite_loss_stops_training_naming_the_step_and_term(tmp_path, data_dir):
-    run = tmp_path / "nan"
+def test_a_non_finite_loss_stops_training_naming_the_step_and_term(train):
     proc = train(
-        run,
         "optim.lr=1e30",
         "optim.warmup_steps=0",
         "callbacks.checkpoint.every_n_train_steps=1",
         steps=30,
         check=False,
-        data_dir=data_dir,
     )
+    run = proc.run_dir
     assert proc.returncode != 0
     last = proc.stderr.strip().splitlines()[-1]
     assert "not finite at step" in last and "Traceback" not in proc.stderr

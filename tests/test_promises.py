@@ -1,0 +1,330 @@
+"""What the README promises and no other test ran: each through the console scripts as a user
+types them (from an empty directory, no run-directory override), on tiny models and few steps.
+
+eval with crop=random and its default 20 repeats; tokenize with split=train|val|all; the cosine
+and step schedules after the linear warm-up; callbacks.extra; trainer=cpu; data=kit; SIGTERM to
+a running training; a run killed before its first checkpoint started over with resume=; a
+checkpoint that needs pickle refused everywhere without unpickling it; model.compile=true
+(inductor) on the CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+TESTS = Path(__file__).resolve().parent
+HANG = 120.0  # seconds: a guard against a hang, never a figure
+
+
+class StepLog(L.Callback):
+    """A user's callback for `callbacks.extra`: appends `<global_step> <lr>` to `path` at the
+    start of every training step (the learning rate that step uses)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        lr = trainer.optimizers[0].param_groups[0]["lr"]
+        with open(self.path, "a") as f:
+            f.write(f"{trainer.global_step} {lr!r}\n")
+
+
+def step_log(path: Path) -> dict[int, float]:
+    if not path.exists():
+        return {}
+    return {int(s): float(lr) for s, lr in (line.split() for line in path.read_text().splitlines() if line)}
+
+
+def with_step_log(path: Path) -> list[str]:
+    return [f"callbacks.extra=[{{_target_:test_promises.StepLog,path:'{path}'}}]"]
+
+
+@pytest.fixture(scope="module")
+def user_env() -> dict[str, str]:
+    """What a user with a callback module of their own sets: its directory on PYTHONPATH."""
+    return {"PYTHONPATH": os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH", "")) if p)}
+
+
+def error_lines(stderr: str) -> list[str]:
+    """stderr without Hydra/Lightning log lines: what the user is told."""
+    return [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("[")]
+
+
+def wait_until(condition, proc: subprocess.Popen, what: str) -> None:
+    start = time.monotonic()
+    while not condition():
+        assert proc.poll() is None, f"the run ended before {what}: exit {proc.returncode}"
+        assert time.monotonic() - start < HANG, f"no {what} after {HANG:.0f} s: the run hangs"
+        time.sleep(0.05)
+
+
+def the_run_dir(cwd: Path) -> Path | None:
+    found = sorted(p.parent for p in (cwd / "outputs").glob("*/*/.hydra"))
+    return found[0] if len(found) == 1 else None
+
+
+# ------------------------------------------------------------------ schedules, extra, trainer=cpu
+WARMUP, STEPS, LR, MIN_RATIO = 3, 12, 2e-4, 0.1
+
+
+@pytest.fixture(scope="module")
+def cosine_run(commands, tiny_training, user_env, tmp_path_factory) -> tuple[Path, dict[int, float]]:
+    """trainer=cpu, optim.schedule=cosine after a 3-step warm-up, a callback from callbacks.extra."""
+    log = tmp_path_factory.mktemp("cosine") / "steps.log"
+    ran = commands(
+        "motion-rvq-train", *tiny_training, "trainer=cpu", f"trainer.max_steps={STEPS}",
+        "trainer.val_check_interval=6", "optim.schedule=cosine", f"optim.warmup_steps={WARMUP}",
+        f"optim.min_lr_ratio={MIN_RATIO}", f"optim.lr={LR}", *with_step_log(log), env=user_env,
+    )  # fmt: skip
+    return ran.run_dir, step_log(log)
+
+
+def test_a_callback_given_in_callbacks_extra_runs_at_every_step(cosine_run):
+    run_dir, steps = cosine_run
+    assert sorted(steps) == list(range(STEPS))
+    saved = (run_dir / "config.yaml").read_text()
+    assert "test_promises.StepLog" in saved  # part of the run's config, so a resume has it too
+
+
+def test_trainer_cpu_trains_on_the_cpu(cosine_run):
+    import yaml
+
+    run_dir, _ = cosine_run
+    config = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert config["trainer"]["accelerator"] == "cpu"
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["step"] == STEPS
+    state = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert all(v.device.type == "cpu" for v in state["state_dict"].values())
+
+
+def test_the_warm_up_is_linear_and_the_cosine_schedule_follows_its_closed_form(cosine_run):
+    _, steps = cosine_run
+    for s, lr in steps.items():
+        if s < WARMUP:
+            want = LR * (s + 1) / WARMUP
+        else:
+            progress = (s - WARMUP) / (STEPS - WARMUP)
+            want = LR * (MIN_RATIO + (1 - MIN_RATIO) * 0.5 * (1 + math.cos(math.pi * progress)))
+        assert lr == pytest.approx(want, rel=1e-9), (s, lr, want)
+    assert steps[WARMUP - 1] == pytest.approx(LR) and steps[STEPS - 1] < 0.15 * LR
+
+
+def test_the_step_schedule_multiplies_by_gamma_at_each_milestone(commands, tiny_training, user_env, tmp_path):
+    log = tmp_path / "steps.log"
+    commands(
+        "motion-rvq-train", *tiny_training, "trainer.max_steps=10", "trainer.val_check_interval=10",
+        "optim.schedule=step", "optim.warmup_steps=2", "optim.milestones=[5,8]", "optim.gamma=0.5",
+        f"optim.lr={LR}", *with_step_log(log), env=user_env, cwd=tmp_path / "cwd",
+    )  # fmt: skip
+    steps = step_log(log)
+    want = {0: LR / 2, 1: LR, 2: LR, 3: LR, 4: LR, 5: LR / 2, 6: LR / 2, 7: LR / 2, 8: LR / 4, 9: LR / 4}
+    assert steps == pytest.approx(want, rel=1e-9)
+
+
+# --------------------------------------------------------------------------- eval and tokenize
+@pytest.fixture(scope="module")
+def checkpoint(cosine_run) -> Path:
+    return cosine_run[0] / "checkpoints" / "last.ckpt"
+
+
+def test_eval_with_random_crops_repeats_20_times_and_reports_their_interval(commands, checkpoint):
+    ran = commands("motion-rvq-eval", f"ckpt_path={checkpoint}", "data=synthetic", "crop=random")
+    result = json.loads((ran.run_dir / "eval.json").read_text())
+    repeats = np.asarray(result["mpjpe_mm_repeats"])
+    assert len(repeats) == 20 and len(set(repeats.tolist())) > 1  # each repeat its own crops
+    assert result["mpjpe_mm"] == pytest.approx(float(repeats.mean()), rel=1e-9)
+    assert result["mpjpe_mm_ci95"] > 0
+    assert result["mpjpe_mm_ci95"] == pytest.approx(1.96 * float(repeats.std()) / math.sqrt(20), rel=1e-6)
+
+
+@pytest.mark.parametrize("split", ["train", "val", "all"])
+def test_tokenize_writes_every_motion_of_the_split(commands, checkpoint, data_cache, split):
+    from datamodules.dataset import read_split
+    from motion_rvq.inference import load_tokens
+
+    ran = commands("motion-rvq-tokenize", f"ckpt_path={checkpoint}", "data=synthetic", "out_dir=tokens",
+                   f"split={split}")  # fmt: skip
+    out = ran.cwd / "tokens"  # out_dir relative to where the user is
+    index = json.loads((out / "index.json").read_text())
+    data = data_cache / "synthetic"
+    roles = ["train", "val", "test"] if split == "all" else [split]
+    listed = {role: read_split(data, role) for role in roles}
+    assert index["split"] == split
+    assert sorted(index["names"]) == sorted(n for role in roles for n in listed[role])
+    assert (
+        len(index["names"]) == len(index["lengths"]) == len(index["splits"]) == sum(map(len, listed.values()))
+    )
+    for name, role in zip(index["names"], index["splits"], strict=True):
+        assert name in listed[role]
+    assert set(index["splits"]) == set(roles)
+    assert sorted(p.stem for p in out.glob("*.npy")) == sorted(index["names"])
+    for name, n in zip(index["names"][:3], index["token_lengths"][:3], strict=True):
+        tokens = load_tokens(out / f"{name}.npy")
+        assert tokens.dtype == np.int16 and tokens.shape == (6, n)
+
+
+# --------------------------------------------------------------------------- data=kit
+def test_data_kit_trains_on_a_kit_layout_directory(commands, tmp_path):
+    from test_datamodule import write_motion_dir
+
+    kit = tmp_path / "KIT-ML"
+    write_motion_dir(kit, {"train": [80] * 8, "val": [70, 60], "test": [70, 60]}, dim=251)
+    ran = commands(
+        "motion-rvq-train", "data=kit", f"data.data_dir={kit}", "model.latent_dim=32", "model.hidden_dim=64",
+        "model.num_embeddings=32", "data.batch_size=4", "data.num_workers=0", "trainer.max_steps=4",
+        "trainer.val_check_interval=4", "callbacks.progress_bar=none", "callbacks.num_render_motions=1",
+        cwd=tmp_path / "cwd",
+    )  # fmt: skip
+    metrics = json.loads((ran.run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["step"] == 4
+    assert math.isfinite(metrics["val/mpjpe_mm"])
+    state = torch.load(ran.run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert state["hyper_parameters"]["model"]["input_dim"] == 251
+    assert state["state_dict"]["mean"].shape == (251,)
+    assert np.load(kit / "Mean.npy").shape == (251,)  # computed from the train split and written
+
+
+# --------------------------------------------------------------------------- SIGTERM and SIGKILL
+def test_sigterm_stops_after_the_running_step_with_a_checkpoint_at_that_step(
+    commands, tiny_training, user_env, tmp_path
+):
+    log, cwd = tmp_path / "steps.log", tmp_path / "cwd"
+    proc = commands.popen(
+        "motion-rvq-train", *tiny_training, "trainer.max_steps=500", "trainer.val_check_interval=500",
+        "callbacks.checkpoint.every_n_train_steps=1000", *with_step_log(log),
+        cwd=cwd, env={**os.environ, **user_env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        wait_until(lambda: len(step_log(log)) >= 3, proc, "three training steps")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=HANG)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    run_dir = the_run_dir(cwd)
+    started = max(step_log(log))
+    state = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert state["global_step"] == metrics["step"] == started + 1 < 500  # the running step finished and saved
+    assert metrics["status"] == "interrupted"
+    assert "resume=" in out + err  # how to continue
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_over_with_resume(
+    commands, tiny_training, user_env, tmp_path
+):
+    log, cwd = tmp_path / "steps.log", tmp_path / "cwd"
+    proc = commands.popen(
+        "motion-rvq-train", *tiny_training, "trainer.max_steps=1000", "trainer.val_check_interval=1000",
+        "callbacks.checkpoint.every_n_train_steps=1000", *with_step_log(log),
+        cwd=cwd, env={**os.environ, **user_env}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        wait_until(lambda: len(step_log(log)) >= 2, proc, "two training steps")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=HANG)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    run_dir = the_run_dir(cwd)
+    assert run_dir is not None and not list(run_dir.glob("checkpoints/*.ckpt"))  # killed before any
+    log.unlink()
+    ran = commands("motion-rvq-train", f"resume={run_dir}", "trainer.max_steps=4", env=user_env)
+    assert not (ran.cwd / "outputs").exists()  # in the same directory, no new one
+    assert sorted(step_log(log)) == [0, 1, 2, 3]  # from the start
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["step"] == 4
+    state = torch.load(run_dir / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert state["global_step"] == 4
+
+
+# --------------------------------------------------------------------------- no unpickling
+class OpensAFile:
+    """Unpickling this object creates `marker` (pickle calls open(marker, "w")): a stand-in for
+    the code a malicious checkpoint would run."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_checkpoint_that_needs_pickle_is_refused_everywhere_and_never_unpickled(
+    commands, checkpoint, tiny_training, tmp_path
+):
+    from motion_rvq.checkpointing import CheckpointError
+    from motion_rvq.inference import load_tokenizer
+
+    marker = tmp_path / "unpickled"
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    ckpt["hyper_parameters"]["extra"] = OpensAFile(marker)
+    bad = tmp_path / "needs_pickle.ckpt"
+    torch.save(ckpt, bad)
+    run = tmp_path / "run"  # a run dir whose last.ckpt is that file
+    shutil.copytree(checkpoint.parent.parent, run)
+    config = run / "config.yaml"
+    config.write_text(config.read_text().replace(str(checkpoint.parent.parent), str(run)))
+    shutil.copy(bad, run / "checkpoints" / "last.ckpt")
+    refused = {
+        "ckpt_path": commands("motion-rvq-train", *tiny_training, f"ckpt_path={bad}", check=False),
+        "resume": commands("motion-rvq-train", f"resume={run}", check=False),
+        "eval": commands("motion-rvq-eval", f"ckpt_path={bad}", "data=synthetic", check=False),
+    }
+    for how, ran in refused.items():
+        lines = error_lines(ran.stderr)
+        assert ran.returncode != 0 and len(lines) == 1, (how, ran.stderr[-2000:])
+        assert "pickle" in lines[0] and ("needs_pickle.ckpt" in lines[0] or "last.ckpt" in lines[0]), lines
+        assert "Traceback" not in ran.stderr
+    with pytest.raises(CheckpointError) as err:
+        load_tokenizer(bad)
+    assert str(bad) in str(err.value) and "pickle" in str(err.value) and "\n" not in str(err.value)
+    assert not marker.exists()  # nothing was unpickled
+    torch.load(bad, map_location="cpu", weights_only=False)  # the test can fail: pickle runs it
+    assert marker.exists()
+
+
+# --------------------------------------------------------------------------- torch.compile
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_model_compile_true_uses_inductor_on_the_cpu_with_the_same_outputs(tmp_path, monkeypatch):
+    """The default backend, compiled for real (a cold cache under tmp_path): eval forward only,
+    which keeps the compile to a few tens of seconds on 2 cores."""
+    from torch._dynamo.utils import counters
+
+    from motion_rvq.module import RVQVAEModule
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
+    tiny = dict(input_dim=263, output_dim=263, latent_dim=32, hidden_dim=64, num_embeddings=32)
+    torch._dynamo.reset()
+    counters.clear()
+    try:
+        compiled = RVQVAEModule(model={**tiny, "compile": True}, feature_dim=263)
+        assert compiled.compile_backend == "inductor"
+        compiled.configure_model()
+        plain = RVQVAEModule(model=tiny, feature_dim=263)
+        plain.load_state_dict(compiled.state_dict())  # the same keys: strict
+        x = torch.randn(2, 263, 24)
+        compiled.model.eval()
+        plain.model.eval()
+        with torch.no_grad():
+            torch.testing.assert_close(compiled.model(x)[0], plain.model(x)[0], rtol=1e-4, atol=1e-5)
+        assert counters["stats"]["unique_graphs"] >= 2  # encoder and decoder went through dynamo
+        assert any((tmp_path / "inductor").rglob("*.py"))  # and inductor wrote their kernels
+    finally:
+        torch._dynamo.reset()
