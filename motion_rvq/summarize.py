@@ -365,7 +365,7 @@ def plot_metric_vs_param(
         ax.set_xticks(list(position.values()), values)
     failed = sum(1 for j in jobs if j.failed and key in j.overrides)
     ax.set_xlabel(key)
-    ax.set_ylabel(metric)
+    ax.set_ylabel("MPJPE (mm)" if metric == MAIN_METRIC else metric)
     ax.set_title(f"{metric} vs {key}" + (f" ({failed} failed jobs not shown)" if failed else ""), fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)

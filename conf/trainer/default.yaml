@@ -1,6 +1,7 @@
 # Lightning Trainer arguments. Sized so the default job (data=demo) ends in minutes on 2 CPU cores.
 accelerator: auto
 devices: 1
+num_nodes: 1                     # machines (torchrun or SLURM starts the processes on each)
 max_steps: 600
 max_epochs: -1
 val_check_interval: 200          # training batches between validations, counted across epochs
