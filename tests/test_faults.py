@@ -300,7 +300,7 @@ def test_fault_injection_suite(tmp_path):
     whose full draw the README reports (the bad checkpoints are the tests above)."""
     out = tmp_path / "faults.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "6", "--kills-per-run", "3",
+        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "6", "--kills-per-run", "2",
          "--npy", "60", "--bad-configs", "4", "--no-checkpoints", "--json", str(out)],
         capture_output=True, text=True, timeout=1200,
     )  # fmt: skip
