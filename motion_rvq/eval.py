@@ -107,8 +107,9 @@ def choose_data(
 
     `overrides` are the command line's (Hydra's task overrides). With `data=NAME` among them, or
     None (an in-process caller composed the config it means), `cfg.data` as it is. Otherwise the
-    data the checkpoint was trained on: the `data` of its run's config.yaml (`find_run_config`),
-    with the command line's `data.key=value` settings on top. Without a run config, `cfg.data`
+    data the checkpoint was trained on, with the command line's `data.key=value` settings on top:
+    the `data` that motion-rvq-train saves in the checkpoint, or for an older checkpoint the `data`
+    of its run's config.yaml (`find_run_config`). Without either, `cfg.data`
     (eval.yaml's default, data=demo) and a warning that says so. `choice`: the data group option
     Hydra composed (its runtime choice), for the name.
     """
@@ -120,7 +121,11 @@ def choose_data(
     own_name = choice or str(cfg.data.get("builder") or Path(str(cfg.data.get("data_dir", "?"))).name)
     if keys is None or "data" in keys:
         return cfg, DataChoice(own_name, "as given" if keys is None else "data= on the command line")
-    run = find_run_config(tokenizer)
+    saved = tokenizer.config.get("data")
+    if isinstance(saved, dict):  # written by motion-rvq-train into the checkpoint itself
+        name = str(tokenizer.config.get("data_name") or own_name)
+        return _with_data(cfg, saved, keys), DataChoice(name, "the checkpoint's training data")
+    run = find_run_config(tokenizer)  # a checkpoint of an older version: its run's config.yaml
     if run is None:
         logging.getLogger(__name__).warning(
             "no config.yaml of the training run beside %s (or one level up): reading data=%s, the "
@@ -129,14 +134,22 @@ def choose_data(
             own_name,
         )
         return cfg, DataChoice(own_name, "the default: no run config.yaml found beside the checkpoint")
-    data = OmegaConf.create(OmegaConf.to_container(run.config.data, resolve=True))
+    data = OmegaConf.to_container(run.config.data, resolve=True)
+    return _with_data(cfg, data, keys), DataChoice(
+        run.data_name, f"the checkpoint's training data, from {run.path}"
+    )
+
+
+def _with_data(cfg: DictConfig, data: dict[str, Any], keys: Sequence[str]) -> DictConfig:
+    """`cfg` with `data` as its data section, the command line's `data.key=value` on top."""
+    data = OmegaConf.create(data)
     for key in keys:
         if key.startswith("data."):
             OmegaConf.update(data, key[len("data.") :], OmegaConf.select(cfg, key), force_add=True)
     chosen = cfg.copy()
     with open_dict(chosen):
         chosen.data = data
-    return chosen, DataChoice(run.data_name, f"the checkpoint's training data, from {run.path}")
+    return chosen
 
 
 def describe_data(name: str, data_dir: str | Path, source: str, split: str) -> str:

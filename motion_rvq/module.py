@@ -83,7 +83,9 @@ class RVQVAEModule(L.LightningModule):
 
     model, loss, optim: plain dicts (the Hydra groups of the same names), kept as the
     checkpoint's hyperparameters, so checkpoints hold primitives only. `mean`/`std` (D,) are the
-    data's normalisation statistics, kept as buffers in every checkpoint.
+    data's normalisation statistics, kept as buffers in every checkpoint. `data` (the resolved
+    data config) and `data_name` (its group option) are kept too, so that eval and tokenize read
+    the data a checkpoint was trained on wherever the checkpoint is copied.
 
     `compile` (or `model["compile"]`, the config key `model.compile`): see `compile_backend`.
     Encoder and decoder are compiled in place (`nn.Module.compile`) in `configure_model`, so
@@ -102,6 +104,8 @@ class RVQVAEModule(L.LightningModule):
         mean: Tensor | None = None,
         std: Tensor | None = None,
         compile: bool | str = False,
+        data: dict[str, Any] | None = None,
+        data_name: str | None = None,
     ) -> None:
         super().__init__()
         model = dict(model)  # the saved model config builds an RVQVAE as it is: no `compile` in it

@@ -103,6 +103,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             fps=datamodule.fps,
             mean=datamodule.mean,
             std=datamodule.std,
+            data=OmegaConf.to_container(cfg.data, resolve=True),  # so eval and tokenize find it
+            data_name=data_choice(cfg),
         )
         resumed_step = None
         if ckpt_path:
@@ -199,6 +201,18 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         if rank_zero:
             write_metrics(metrics_path, "failed", step, metrics, error=f"{type(e).__name__}: {e}")
         raise
+
+
+def data_choice(cfg: DictConfig) -> str:
+    """The data group option of this run (demo, synthetic, humanml3d, ...) as Hydra chose it; the
+    data's builder or directory name outside Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        choice = HydraConfig.get().runtime.choices.get("data")
+        if choice:
+            return str(choice)
+    return str(cfg.data.get("builder") or Path(str(cfg.data.get("data_dir", "data"))).name)
 
 
 def launched_as_rank_zero() -> bool:

@@ -292,9 +292,7 @@ def test_tokenize_defaults_to_it_too_and_an_explicit_data_wins(compose, trained,
     )
 
 
-def test_a_checkpoint_without_its_run_config_falls_back_to_the_default_saying_so(
-    compose, trained, tmp_path, caplog
-):
+def test_a_checkpoint_copied_away_from_its_run_still_reads_its_own_data(compose, trained, tmp_path):
     from motion_rvq.eval import choose_data
     from motion_rvq.inference import find_run_config, load_tokenizer
 
@@ -303,6 +301,26 @@ def test_a_checkpoint_without_its_run_config_falls_back_to_the_default_saying_so
     (tmp_path / "config.yaml").write_text("model:\n  num_quantizers: 2\ndata:\n  data_dir: elsewhere\n")
     tok = load_tokenizer(lone)
     assert find_run_config(tok) is None  # a config.yaml of another model is not its run config
+    cfg = compose("eval", f"ckpt_path={lone}", outside_run=True)
+    chosen, data = choose_data(cfg, tok, [f"ckpt_path={lone}"], "demo")
+    assert chosen.data.data_dir == str(trained["data"]) and data.name == "synthetic"
+    assert data.source == "the checkpoint's training data"
+
+
+def test_an_older_checkpoint_without_data_or_run_config_falls_back_to_the_default_saying_so(
+    compose, trained, tmp_path, caplog
+):
+    import torch
+
+    from motion_rvq.eval import choose_data
+    from motion_rvq.inference import load_tokenizer
+
+    checkpoint = torch.load(trained["ckpt"], weights_only=True)
+    for key in ("data", "data_name"):  # as motion-rvq-train wrote them before it saved the data
+        checkpoint["hyper_parameters"].pop(key)
+    lone = tmp_path / "last.ckpt"
+    torch.save(checkpoint, lone)
+    tok = load_tokenizer(lone)
     cfg = compose("eval", f"ckpt_path={lone}", outside_run=True)
     with caplog.at_level("WARNING"):
         chosen, data = choose_data(cfg, tok, [f"ckpt_path={lone}"], "demo")
