@@ -115,10 +115,10 @@ def choose_data(
     """
     import logging
 
-    from motion_rvq.inference import find_run_config
+    from motion_rvq.inference import data_label, find_run_config
 
     keys = None if overrides is None else override_keys(overrides)
-    own_name = choice or str(cfg.data.get("builder") or Path(str(cfg.data.get("data_dir", "?"))).name)
+    own_name = data_label(cfg.data, choice)
     if keys is None or "data" in keys:
         return cfg, DataChoice(own_name, "as given" if keys is None else "data= on the command line")
     saved = tokenizer.config.get("data")
@@ -309,6 +309,7 @@ def evaluate_motions(
     seed: int = 0,
 ) -> dict[str, Any]:
     """The eval.json figures of raw motions [(T_i, D)] under `tokenizer` (see the module docstring)."""
+    from motion_rvq.metrics import bits_per_second
     from motion_rvq.model.quantizer import code_perplexity, code_usage
 
     if crop not in CROPS:
@@ -338,7 +339,9 @@ def evaluate_motions(
         "mpjpe_mm_by_depth": first["mpjpe_mm_by_depth"],
         "perplexity": [float(code_perplexity(c)) for c in counts],
         "usage": [float(code_usage(c)) for c in counts],
-        "bits_per_second": tokenizer.num_quantizers * math.log2(tokenizer.num_embeddings) * tokens_per_second,
+        "bits_per_second": bits_per_second(
+            tokenizer.num_quantizers, tokenizer.num_embeddings, tokenizer.fps, ratio
+        ),
         "tokens_per_second": tokens_per_second,
         "feature_mae": first["feature_mae"],
         "num_motions": int((lengths >= UNIT).sum()),

@@ -220,8 +220,13 @@ class RunConfig:
             choice = OmegaConf.select(OmegaConf.load(hydra_yaml), "hydra.runtime.choices.data")
         except (OSError, ValueError, yaml.YAMLError, OmegaConfBaseException):
             choice = None
-        data = self.config.data
-        return str(choice or data.get("builder") or Path(str(data.get("data_dir", "?"))).name)
+        return data_label(self.config.data, choice)
+
+
+def data_label(data: Any, choice: str | None = None) -> str:
+    """A data config's name for output lines: the data group option Hydra chose (`choice`), else
+    its builder (demo, synthetic), else its directory's name."""
+    return str(choice or data.get("builder") or Path(str(data.get("data_dir", "?"))).name)
 
 
 def find_run_config(tokenizer: Tokenizer) -> RunConfig | None:

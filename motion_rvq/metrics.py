@@ -7,10 +7,18 @@ over the set. Sums are returned so that batches (and ranks) add up exactly.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from motion_rvq.features import recover_joints
+
+
+def bits_per_second(num_quantizers: int, num_embeddings: int, fps: float, downsampling_ratio: int) -> float:
+    """The tokens' rate: each of the layers spends log2(codebook size) bits per latent step, and a
+    latent step covers `downsampling_ratio` frames at `fps`."""
+    return num_quantizers * math.log2(num_embeddings) * fps / downsampling_ratio
 
 
 def protocol_lengths(lengths: Tensor, multiple: int = 4) -> Tensor:

@@ -208,11 +208,10 @@ def data_choice(cfg: DictConfig) -> str:
     data's builder or directory name outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
 
-    if HydraConfig.initialized():
-        choice = HydraConfig.get().runtime.choices.get("data")
-        if choice:
-            return str(choice)
-    return str(cfg.data.get("builder") or Path(str(cfg.data.get("data_dir", "data"))).name)
+    from motion_rvq.inference import data_label
+
+    choice = HydraConfig.get().runtime.choices.get("data") if HydraConfig.initialized() else None
+    return data_label(cfg.data, choice)
 
 
 def launched_as_rank_zero() -> bool:
@@ -423,15 +422,16 @@ def final_split_figures(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     """What metrics.json adds after a completed run: `bits_per_second` of the tokens, and with
     `eval_train_split` the final model's MPJPE on the train split (whole motions, by the
     protocol of motion-rvq-eval), beside the held-out val/mpjpe_mm."""
-    import math
+    from motion_rvq.metrics import bits_per_second
 
-    fps = float(cfg.data.get("fps") or 20.0)
     model = cfg.model
     figures = {
-        "bits_per_second": int(model.num_quantizers)
-        * math.log2(int(model.num_embeddings))
-        * fps
-        / int(model.downsampling_ratio)
+        "bits_per_second": bits_per_second(
+            int(model.num_quantizers),
+            int(model.num_embeddings),
+            float(cfg.data.get("fps") or 20.0),
+            int(model.downsampling_ratio),
+        )
     }
     last = run_dir / "checkpoints" / "last.ckpt"
     if cfg.get("eval_train_split") and last.is_file():
