@@ -24,8 +24,8 @@ import torch
 from torch import nn
 
 from datamodules import MotionDataModule
-from motion_rvq.logging import RunLogger
-from motion_rvq.module import RVQVAEModule
+from motion_rvq.training.logging import RunLogger
+from motion_rvq.training.module import RVQVAEModule
 
 SEED_MODEL = dict(input_dim=263, output_dim=263)
 
@@ -98,26 +98,21 @@ class PartTimer(L.Callback):
 
         quantizer.register_forward_pre_hook(pre)
         quantizer.register_forward_hook(post)
-        original = module.log_dict
-
-        def timed_log_dict(*args, **kwargs):
-            start = time.perf_counter()
-            out = original(*args, **kwargs)
-            self._t["log_in_step"] = self._t.get("log_in_step", 0.0) + time.perf_counter() - start
-            return out
-
-        module.log_dict = timed_log_dict
+        module.log_dict = self._timed(module.log_dict, "log_in_step")
 
     def attach_logger(self, logger: RunLogger) -> None:
-        original = logger.log_metrics
+        logger.log_metrics = self._timed(logger.log_metrics, "log_write")
 
-        def timed_log_metrics(*args, **kwargs):
+    def _timed(self, original, key: str):
+        """`original`, with the time spent in it added to self._t[key]."""
+
+        def timed(*args, **kwargs):
             start = time.perf_counter()
             out = original(*args, **kwargs)
-            self._t["log_write"] = self._t.get("log_write", 0.0) + time.perf_counter() - start
+            self._t[key] = self._t.get(key, 0.0) + time.perf_counter() - start
             return out
 
-        logger.log_metrics = timed_log_metrics
+        return timed
 
     def _keep(self, trainer: L.Trainer) -> bool:
         return trainer.global_step > self.skip

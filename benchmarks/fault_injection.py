@@ -455,7 +455,7 @@ def malformed_motions(root: Path, count: int, seed: int) -> list[dict]:
     """Random mutations of valid motion files, each read by the loader's file check."""
     if count <= 0:
         return []
-    from datamodules.dataset import check_motion_file
+    from datamodules.npy import check_motion_file
 
     rng = np.random.default_rng(seed)
     directory = root / "npy"

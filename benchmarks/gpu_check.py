@@ -129,8 +129,8 @@ class StepTimer(L.Callback):
 def throughput_run(args: argparse.Namespace, precision: str, compile_backend: str | None, work: Path) -> dict:
     """A real Lightning fit of the seed model; steps/s and frames/s after the warm-up."""
     from datamodules import MotionDataModule
-    from motion_rvq.logging import RunLogger
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.training.logging import RunLogger
+    from motion_rvq.training.module import RVQVAEModule
 
     L.seed_everything(args.seed, verbose=False)
     dm = MotionDataModule(

@@ -4,20 +4,19 @@
     dm = MotionDataModule(data_dir=..., batch_size=64)
     dm.setup("fit"); batch = next(iter(dm.train_dataloader()))
 
-The public names load lazily, so `import datamodules` (and `datamodules.io`, `datamodules.stats`)
-does not import Lightning or torch until one of them is used.
+The public names load lazily, so `import datamodules` (and `datamodules.stats`) does not import
+Lightning or torch until one of them is used.
 """
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from motion_rvq.lazy import lazy_names
 
 _LAZY = {
     "MotionDataModule": "datamodules.datamodule",
     "MotionDataWarning": "datamodules.datamodule",
     "MotionDataset": "datamodules.dataset",
-    "MotionDataError": "datamodules.dataset",
+    "MotionDataError": "datamodules.npy",
     "InMemoryFeatures": "datamodules.dataset",
     "MemmapFeatures": "datamodules.dataset",
     "read_split": "datamodules.dataset",
@@ -27,19 +26,9 @@ _LAZY = {
     "LengthBucketBatchSampler": "datamodules.samplers",
     "ResumableDataLoader": "datamodules.samplers",
     "compute_mean_std": "datamodules.stats",
-    "save_npy_atomic": "datamodules.io",
 }
 
 __all__ = list(_LAZY)
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'datamodules' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_names(__name__, _LAZY, globals())

@@ -28,7 +28,6 @@ import logging
 import os
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,30 +37,17 @@ from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader
 
 from datamodules.collate import MotionCollate
-from datamodules.dataset import (
-    MEAN_FILE,
-    MOTION_DIR,
-    STD_FILE,
-    Features,
-    MotionDataError,
-    MotionDataset,
-    MotionFile,
-    SplitScan,
-    common_dim,
-    format_problems,
-    read_features,
-    read_stats_file,
-    scan_split,
-)
-from datamodules.io import save_npy_atomic
+from datamodules.dataset import MEAN_FILE, MOTION_DIR, STD_FILE, MotionDataset
 from datamodules.names import name_problem
+from datamodules.npy import MotionDataError
+from datamodules.reading import RawSplit, SplitReader, format_problems
 from datamodules.samplers import (
     EpochRandomSampler,
     LengthBucketBatchSampler,
     ResumableDataLoader,
     UnpaddedDistributedSampler,
 )
-from datamodules.stats import compute_mean_std
+from motion_rvq.checks import check_int
 from motion_rvq.features.layout import FeatureLayout, layout_for_dim
 
 log = logging.getLogger(__name__)
@@ -76,17 +62,6 @@ _ROLES = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "pre
 
 class MotionDataWarning(UserWarning):
     """Bad motion files were left out (on_bad_file="skip")."""
-
-
-@dataclass
-class _RawSplit:
-    """A split's checked files and their (not yet normalised) features."""
-
-    split: str
-    listed: int
-    bad: int
-    files: list[MotionFile]
-    features: Features
 
 
 def available_cpus() -> int:
@@ -109,12 +84,7 @@ def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
 
 
 def _check_int(key: str, value: Any, minimum: int, optional: bool = False) -> None:
-    if optional and value is None:
-        return
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise MotionDataError(
-            f"data.{key}={value!r}: expected an integer >= {minimum}{' or null' if optional else ''}"
-        )
+    check_int(f"data.{key}", value, minimum, optional=optional, error=MotionDataError)
 
 
 class MotionDataModule(LightningDataModule):
@@ -182,10 +152,8 @@ class MotionDataModule(LightningDataModule):
             )
         self.data_dir = Path(os.path.abspath(Path(data_dir).expanduser()))
         self.batch_size, self.num_workers, self.mode = int(batch_size), int(num_workers), mode
-        self.window_length, self.min_length, self.max_length = (
-            int(window_length),
-            int(min_length),
-            int(max_length),
+        self.window_length, self.min_length, self.max_length = map(
+            int, (window_length, min_length, max_length)
         )
         self.drop_longer_than = None if drop_longer_than is None else int(drop_longer_than)
         self.short_windows, self.pad_multiple, self.seed = short_windows, int(pad_multiple), int(seed)
@@ -197,12 +165,11 @@ class MotionDataModule(LightningDataModule):
         self.fps = float(fps)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.builder, self.builder_kwargs = builder, dict(builder_kwargs or {})
-        self._dim = None if feature_dim is None else int(feature_dim)
-        self._dim_source = "data.feature_dim"
-        self._mean: np.ndarray | None = None
-        self._std: np.ndarray | None = None
+        dim = None if feature_dim is None else int(feature_dim)
+        self._reader = SplitReader(
+            self.data_dir, self.splits, dim=dim, mmap=self.mmap, on_bad_file=on_bad_file
+        )
         self._datasets: dict[str, MotionDataset] = {}
-        self._scans: dict[str, SplitScan] = {}
         self._train_loader: ResumableDataLoader | None = None
         self._resume_state: dict[str, int] | None = None
 
@@ -211,9 +178,9 @@ class MotionDataModule(LightningDataModule):
     @property
     def feature_dim(self) -> int:
         """D, the features per frame (the given `feature_dim`, else known after setup)."""
-        if self._dim is None:
+        if self._reader.dim is None:
             raise RuntimeError("feature_dim is known after setup() reads the data (or pass feature_dim=)")
-        return self._dim
+        return self._reader.dim
 
     @property
     def skeleton(self) -> str:
@@ -228,12 +195,12 @@ class MotionDataModule(LightningDataModule):
     @property
     def mean(self) -> torch.Tensor:
         """(D,) float32 Mean used to normalise (a copy): x = normalised * std + mean."""
-        return torch.from_numpy(self._stats()[0].copy())
+        return torch.from_numpy(self._reader.stats()[0].copy())
 
     @property
     def std(self) -> torch.Tensor:
         """(D,) float32 Std used to normalise (a copy)."""
-        return torch.from_numpy(self._stats()[1].copy())
+        return torch.from_numpy(self._reader.stats()[1].copy())
 
     def dataset(self, role: str) -> MotionDataset:
         """The dataset of "train", "val" or "test", set up on first use."""
@@ -247,17 +214,10 @@ class MotionDataModule(LightningDataModule):
 
     def prepare_data(self) -> None:
         """Build the directory with `builder` (once per node under Lightning); nothing without one."""
-        if self.builder is None:
-            return
-        try:
-            from datamodules.builders import build
-        except ModuleNotFoundError as e:
-            if e.name != "datamodules.builders":
-                raise
-            raise MotionDataError(
-                f"data.builder={self.builder!r} needs datamodules/builders.py, which is missing"
-            ) from e
-        build(self.builder, self.data_dir, **self.builder_kwargs)
+        if self.builder is not None:
+            from datamodules.builders import build  # here: only a builder's data needs the builders
+
+            build(self.builder, self.data_dir, **self.builder_kwargs)
 
     def setup(self, stage: str | None = None) -> None:
         """Read, check and normalise the splits that `stage` needs (fit: train + val); once each."""
@@ -267,16 +227,17 @@ class MotionDataModule(LightningDataModule):
         if not roles:
             return
         self._check_data_dir()
-        stats_missing = self._mean is None and not all(
+        reader = self._reader
+        stats_missing = reader.mean is None and not all(
             (self.data_dir / f).is_file() for f in (MEAN_FILE, STD_FILE)
         )
         for role in dict.fromkeys([*roles, "train"] if stats_missing else roles):
-            self._scan(role)  # every split's names checked before any file is read or written
-        self._check_given_dim()
+            reader.scan(role)  # every split's names checked before any file is read or written
+        reader.check_given_dim()
         skipped: list[tuple[Path, str]] = []
-        raw = self._load_stats(skipped) if self._mean is None else {}
+        raw = reader.load_stats(skipped) if reader.mean is None else {}
         for role in roles:
-            split = raw.pop(role, None) or self._read(role, skipped)
+            split = raw.pop(role, None) or reader.read(role, skipped)
             self._datasets[role] = self._make_dataset(role, split)
         if skipped:
             warnings.warn(
@@ -329,12 +290,7 @@ class MotionDataModule(LightningDataModule):
         if self._train_loader is not None:
             self._train_loader.load_state_dict(self._resume_state)
 
-    # ------------------------------------------------------------------ reading the data
-
-    def _stats(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._mean is None or self._std is None:
-            raise RuntimeError("Mean/Std are known after setup() reads the data")
-        return self._mean, self._std
+    # ------------------------------------------------------------------ the directory and the datasets
 
     def _check_data_dir(self) -> None:
         if self.builder is not None and self.trainer is None and not self.data_dir.is_dir():
@@ -350,113 +306,9 @@ class MotionDataModule(LightningDataModule):
                 f"{self.data_dir / MOTION_DIR} not found: expected the motion files as {MOTION_DIR}/<name>.npy"
             )
 
-    def _scan(self, role: str) -> SplitScan:
-        """The split's file list and headers, read once per setup."""
-        if role not in self._scans:
-            self._scans[role] = scan_split(self.data_dir, self.splits[role])
-        return self._scans[role]
-
-    def _check_given_dim(self) -> None:
-        """A data.feature_dim that most train motions do not have is the config's mistake: say
-        so before any statistics file is compared with it."""
-        if self._dim is None or self._dim_source != "data.feature_dim":
-            return
-        scan = self._scan("train")
-        majority = common_dim(scan.files)
-        if (
-            majority is not None
-            and majority != self._dim
-            and 2 * sum(f.dim == majority for f in scan.files) > len(scan.files)
-        ):
-            raise MotionDataError(
-                f"data.feature_dim={self._dim}: the motions of {self.data_dir} have {majority} features "
-                f"(e.g. {next(f.path for f in scan.files if f.dim == majority)}); set data.feature_dim={majority} "
-                "or point data.data_dir at the matching dataset"
-            )
-
-    def _read(self, role: str, skipped: list[tuple[Path, str]]) -> _RawSplit:
-        """Scan, check the feature dim, read and check the data of one split."""
-        scan = self._scan(role)
-        majority = common_dim(scan.files)
-        if self._dim is None:
-            self._dim, self._dim_source = majority, f"the most common dim in {scan.split}.txt"
-        elif (
-            majority is not None
-            and majority != self._dim
-            and 2 * sum(f.dim == majority for f in scan.files) > len(scan.files)
-        ):
-            example = next(f for f in scan.files if f.dim == majority)
-            fix = (
-                "delete them to recompute them from the train split"
-                if self._dim_source.startswith(MEAN_FILE)
-                else "set data.feature_dim (263 HumanML3D, 251 KIT-ML)"
-            )
-            raise MotionDataError(
-                f"the motions of the {scan.split} split have {majority} features (e.g. {example.path}), but "
-                f"{self._dim} are expected (from {self._dim_source}): {fix}, or point data.data_dir at the "
-                f"matching dataset"
-            )
-        problems = scan.problems + [
-            (f.path, f"has feature dim {f.dim}, expected {self._dim} (from {self._dim_source})")
-            for f in scan.files
-            if f.dim != self._dim
-        ]
-        features, files, unreadable = read_features([f for f in scan.files if f.dim == self._dim], self.mmap)
-        problems += unreadable
-        if problems and self.on_bad_file == "error":
-            raise MotionDataError(
-                f"{len(problems)} bad motion file(s) in the {scan.split} split of {self.data_dir}:\n"
-                f"{format_problems(problems, self.data_dir)}\n"
-                f"Fix or remove them, or set data.on_bad_file=skip to leave them out."
-            )
-        skipped.extend(problems)
-        return _RawSplit(scan.split, scan.listed, len(problems), files, features)
-
-    def _load_stats(self, skipped: list[tuple[Path, str]]) -> dict[str, _RawSplit]:
-        """Read Mean/Std, or compute them from the train split and write the missing file(s).
-
-        Returns the train split if it had to be read for that, so that setup does not read it twice.
-        """
-        paths = self.data_dir / MEAN_FILE, self.data_dir / STD_FILE
-        if all(p.is_file() for p in paths):
-            if self._dim is None:
-                self._dim_source = f"{MEAN_FILE}/{STD_FILE}"
-            self._mean = read_stats_file(paths[0], self._dim)
-            self._dim = self._mean.shape[0]
-            self._std = read_stats_file(paths[1], self._dim, positive=True)
-            return {}
-        train = self._read("train", skipped)
-        if not train.files:
-            raise MotionDataError(
-                f"cannot compute {MEAN_FILE}/{STD_FILE}: the {train.split} split of {self.data_dir} has no valid motions"
-            )
-        try:
-            mean, std = compute_mean_std(train.features.raw_motions(), layout_for_dim(train.files[0].dim))
-        except ValueError as e:
-            raise MotionDataError(
-                f"cannot compute {STD_FILE} from the {train.split} split ({e}): put {MEAN_FILE} and {STD_FILE} "
-                f"(shape ({self._dim},)) in {self.data_dir}"
-            ) from e
-        computed = {paths[0]: mean, paths[1]: std}
-        for path, values in computed.items():
-            if path.is_file():  # half a pair (e.g. an interrupted write): keep the file that is there
-                computed[path] = read_stats_file(path, self._dim, positive=path.name == STD_FILE)
-                continue
-            try:
-                save_npy_atomic(path, values)
-            except OSError as e:
-                raise MotionDataError(
-                    f"cannot write {path} ({e}): make {self.data_dir} writable or provide the file"
-                ) from e
-            log.info(
-                "wrote %s, computed from the %d motions of the %s split", path, len(train.files), train.split
-            )
-        self._mean, self._std = computed[paths[0]], computed[paths[1]]
-        return {"train": train}
-
-    def _make_dataset(self, role: str, raw: _RawSplit) -> MotionDataset:
+    def _make_dataset(self, role: str, raw: RawSplit) -> MotionDataset:
         """Normalise a split and apply the length filters."""
-        raw.features.normalise_(*self._stats())
+        raw.features.normalise_(*self._reader.stats())
         lengths = np.asarray([f.length for f in raw.files], dtype=np.int64)
         filters = {f"shorter than min_length={self.min_length}": lengths < self.min_length}
         if self.drop_longer_than is not None:

@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from datamodules.builders import MotionSet, build_cached
+from datamodules.cache import MotionSet, build_cached
 from motion_rvq.features import SMPL22_SKELETON, forward_kinematics
 from motion_rvq.features.quaternion import qmul
 
@@ -414,28 +414,18 @@ def build_synthetic_dataset(
     test_fraction: float = 0.1,
 ) -> Path:
     """Write (or find cached) `num_motions` synthetic motions in the HumanML3D layout; see
-    `datamodules.builders`. Splits are seeded random, 80/10/10 by default."""
+    `datamodules.cache`. Splits are seeded random, 80/10/10 by default."""
     kinds = tuple(kinds)
     unknown = sorted(set(kinds) - set(KINDS))
     if unknown or not kinds:
         raise ValueError(f"kinds={list(kinds)}: expected a non-empty list of {list(KINDS)}")
-    params = {
-        "num_motions": num_motions,
-        "seed": seed,
-        "kinds": list(kinds),
-        "min_frames": min_frames,
-        "max_frames": max_frames,
-        "val_fraction": val_fraction,
-        "test_fraction": test_fraction,
-        "fps": FPS,
-    }
+    params = {"num_motions": num_motions, "seed": seed, "kinds": list(kinds), "min_frames": min_frames,
+              "max_frames": max_frames, "val_fraction": val_fraction, "test_fraction": test_fraction, "fps": FPS}  # fmt: skip
 
     def make() -> MotionSet:
         motions = generate_motions(num_motions, seed, kinds, min_frames, max_frames)
-        names = [m.name for m in motions]
-        return MotionSet(
-            {m.name: m.joints for m in motions}, split_names(names, seed, val_fraction, test_fraction)
-        )
+        splits = split_names([m.name for m in motions], seed, val_fraction, test_fraction)
+        return MotionSet({m.name: m.joints for m in motions}, splits)
 
     return build_cached(
         data_dir,

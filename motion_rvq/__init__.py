@@ -6,10 +6,8 @@ does not pay for the model's imports.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
-
-from motion_rvq import resolvers as _resolvers  # noqa: F401  (the configs' resolvers)
+from motion_rvq.config import resolvers as _resolvers  # noqa: F401  (the configs' resolvers)
+from motion_rvq.lazy import lazy_names
 
 __version__ = "0.1.0"
 
@@ -25,13 +23,4 @@ _LAZY = {
 __all__ = [*_LAZY, "__version__"]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'motion_rvq' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_names(__name__, _LAZY, globals())

@@ -1,6 +1,6 @@
-"""`python -m motion_rvq`: build the seed model and show what it does with one batch of motion.
+"""`python -m motion_rvq`: build the default model and show what it does with one batch of motion.
 
-A quick check that the installation works: the Motion-S RVQ-VAE of the seed card, one
+A quick check that the installation works: the Motion-S RVQ-VAE at its defaults, one
 training step on random motion, then tokens out and motion back in eval mode.
 """
 
@@ -15,7 +15,7 @@ from motion_rvq import RVQVAE, compute_rvq_loss
 
 def main() -> None:
     torch.manual_seed(0)
-    model = RVQVAE()  # the seed card's defaults: 263 -> 256, ratio 4, 6 x 512 codes
+    model = RVQVAE()  # the defaults: 263 -> 256, ratio 4, 6 x 512 codes
     params = sum(p.numel() for p in model.parameters())
     print(
         f"Motion-S RVQ-VAE: {params / 1e6:.2f} M parameters, {model.num_quantizers} codebooks of "

@@ -13,30 +13,24 @@ joints = tok.tokens_to_joints(tokens, length=T)    # -> (T, J, 3) metres
 
 Everything comes from the checkpoint alone (its hyper_parameters and state_dict, read with
 `weights_only=True`): the model's config and the normalisation statistics it was trained with.
-Raw features of any data are normalised with the checkpoint's Mean/Std, never the data's
-(shared/spec/contract.md). The model is in eval mode: deterministic, no codebook updates.
+Raw features of any data are normalised with the checkpoint's Mean/Std, never the data's. The model is in eval mode: deterministic, no codebook updates.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import yaml
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 from torch import Tensor
 
-from motion_rvq.checkpointing import CheckpointError, load_checkpoint
 from motion_rvq.features import recover_joints
 from motion_rvq.model import RVQVAE
+from motion_rvq.training.checkpoints import CheckpointError, load_checkpoint
 
 MODEL_PREFIX = "model."
-RUN_CONFIG = "config.yaml"  # what motion-rvq-train saves in its run directory
 STAT_KEYS = ("mean", "std")
 
 
@@ -173,6 +167,13 @@ def _check_state(model: RVQVAE, state: dict[str, Tensor], path: str) -> None:
         )
 
 
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> cuda when available, else cpu; anything else as torch names it."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def load_tokenizer(ckpt_path: str | os.PathLike, map_location: Any = "cpu") -> Tokenizer:
     """The `Tokenizer` of a motion-rvq-train checkpoint, built from the checkpoint only."""
     path = str(ckpt_path)
@@ -201,52 +202,6 @@ def load_tokenizer(ckpt_path: str | os.PathLike, map_location: Any = "cpu") -> T
     device = mean.device
     model = model.to(device).eval()
     return Tokenizer(model=model, mean=mean, std=std, config=hp, ckpt_path=path)
-
-
-# --------------------------------------------------------------------------- where it came from
-@dataclass(frozen=True)
-class RunConfig:
-    """The saved config of the training run that wrote a checkpoint (motion-rvq-train's config.yaml)."""
-
-    path: Path
-    config: DictConfig
-
-    @property
-    def data_name(self) -> str:
-        """The run's data group option (demo, synthetic, humanml3d, ...), as Hydra recorded it; else
-        the data's builder or directory name."""
-        hydra_yaml = self.path.parent / ".hydra" / "hydra.yaml"
-        try:
-            choice = OmegaConf.select(OmegaConf.load(hydra_yaml), "hydra.runtime.choices.data")
-        except (OSError, ValueError, yaml.YAMLError, OmegaConfBaseException):
-            choice = None
-        return data_label(self.config.data, choice)
-
-
-def data_label(data: Any, choice: str | None = None) -> str:
-    """A data config's name for output lines: the data group option Hydra chose (`choice`), else
-    its builder (demo, synthetic), else its directory's name."""
-    return str(choice or data.get("builder") or Path(str(data.get("data_dir", "?"))).name)
-
-
-def find_run_config(tokenizer: Tokenizer) -> RunConfig | None:
-    """The config.yaml of the run that trained `tokenizer`: beside its checkpoint or one level up
-    (RUN_DIR/checkpoints/last.ckpt), and only one whose model config is the checkpoint's (a
-    config.yaml of another run is not taken for it). None when there is none."""
-    ckpt = Path(tokenizer.ckpt_path).absolute()
-    model = tokenizer.config.get("model") or {}
-    for directory in (ckpt.parent, ckpt.parent.parent):
-        path = directory / RUN_CONFIG
-        try:
-            saved = OmegaConf.load(path) if path.is_file() else None
-        except (OSError, ValueError, yaml.YAMLError, OmegaConfBaseException):
-            saved = None
-        if not isinstance(saved, DictConfig) or not isinstance(saved.get("data"), DictConfig):
-            continue
-        saved_model = OmegaConf.to_container(saved.get("model") or OmegaConf.create(), resolve=True)
-        if {k: v for k, v in saved_model.items() if k in model} == model and set(model) <= set(saved_model):
-            return RunConfig(path, saved)
-    return None
 
 
 # --------------------------------------------------------------------------- the way back

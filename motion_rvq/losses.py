@@ -1,4 +1,4 @@
-"""The seed card's training objective, as true masked means (contract deviation 3)."""
+"""The Motion-S RVQ-VAE's training objective, as true masked means (sum over real elements / count)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from motion_rvq.features.layout import ROOT
-from motion_rvq.model.masking import check_mask
+from motion_rvq.model.masking import as_channel_mask, check_mask
 
 
 def masked_smooth_l1(pred: Tensor, target: Tensor, mask: Tensor | None) -> Tensor:
@@ -17,7 +17,7 @@ def masked_smooth_l1(pred: Tensor, target: Tensor, mask: Tensor | None) -> Tenso
     """
     if mask is None:
         return F.smooth_l1_loss(pred, target)
-    m = mask.unsqueeze(1).to(pred.dtype)
+    m = as_channel_mask(mask, pred.dtype)
     error = F.smooth_l1_loss(pred, target, reduction="none")
     count = m.sum() * pred.shape[1]
     return (error * m).sum() / count.clamp_min(1)
@@ -26,6 +26,14 @@ def masked_smooth_l1(pred: Tensor, target: Tensor, mask: Tensor | None) -> Tenso
 def temporal_difference(x: Tensor) -> Tensor:
     """(B, C, N) -> (B, C, N - 1): x[t + 1] - x[t]."""
     return x[..., 1:] - x[..., :-1]
+
+
+def weighted_loss(
+    rec: Tensor, glob: Tensor, vel: Tensor, commit: Tensor, global_weight: float, vel_weight: float,
+    commit_weight: float,
+) -> Tensor:  # fmt: skip
+    """The objective from its terms: rec + global_weight * global + vel_weight * vel + commit_weight * commit."""
+    return rec + global_weight * glob + vel_weight * vel + commit_weight * commit
 
 
 def compute_rvq_loss(
@@ -59,6 +67,6 @@ def compute_rvq_loss(
     else:
         vel = recon.new_zeros(())
     commit = torch.as_tensor(commit, dtype=rec.dtype, device=rec.device)
-    total = rec + global_weight * glob + vel_weight * vel + commit_weight * commit
+    total = weighted_loss(rec, glob, vel, commit, global_weight, vel_weight, commit_weight)
     parts = {"loss": total, "rec": rec, "global": glob, "vel": vel, "commit": commit}
     return total, {k: v.detach() for k, v in parts.items()}

@@ -57,24 +57,34 @@ def tiny_training() -> list[str]:
     return list(TINY_TRAINING)
 
 
-def smooth_motion(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tensor:
-    """Smooth, structured test motion (B, D, N): sums of a few sinusoids per feature."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(frames, dtype=torch.float32)
-    freq = torch.rand(batch, dim, 3, generator=g) * 0.3 + 0.02
-    phase = torch.rand(batch, dim, 3, generator=g) * 6.28
-    amp = torch.randn(batch, dim, 3, generator=g)
-    return (amp[..., None] * torch.sin(freq[..., None] * t + phase[..., None])).sum(2)
+@pytest.fixture(scope="session")
+def smooth_motion() -> Callable[..., torch.Tensor]:
+    """smooth_motion(batch, dim, frames, seed=0): smooth test motion (B, D, N), a few sinusoids each."""
+
+    def make(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tensor:
+        g = torch.Generator().manual_seed(seed)
+        t = torch.arange(frames, dtype=torch.float32)
+        freq = torch.rand(batch, dim, 3, generator=g) * 0.3 + 0.02
+        phase = torch.rand(batch, dim, 3, generator=g) * 6.28
+        amp = torch.randn(batch, dim, 3, generator=g)
+        return (amp[..., None] * torch.sin(freq[..., None] * t + phase[..., None])).sum(2)
+
+    return make
 
 
-def wave_motion(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tensor:
-    """A learnable family of motions (B, D, N): one travelling wave with random phase and speed."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(frames, dtype=torch.float32)
-    phase = torch.rand(batch, 1, 1, generator=g) * 6.28
-    speed = torch.rand(batch, 1, 1, generator=g) * 0.2 + 0.1
-    harmonic = torch.linspace(0.5, 1.5, dim)[None, :, None]
-    return torch.sin(speed * harmonic * t + phase * harmonic)
+@pytest.fixture(scope="session")
+def wave_motion() -> Callable[..., torch.Tensor]:
+    """wave_motion(batch, dim, frames, seed=0): learnable motion (B, D, N), one travelling wave."""
+
+    def make(batch: int, dim: int, frames: int, seed: int = 0) -> torch.Tensor:
+        g = torch.Generator().manual_seed(seed)
+        t = torch.arange(frames, dtype=torch.float32)
+        phase = torch.rand(batch, 1, 1, generator=g) * 6.28
+        speed = torch.rand(batch, 1, 1, generator=g) * 0.2 + 0.1
+        harmonic = torch.linspace(0.5, 1.5, dim)[None, :, None]
+        return torch.sin(speed * harmonic * t + phase * harmonic)
+
+    return make
 
 
 # ------------------------------------------------------------------------- the commands
@@ -175,7 +185,7 @@ def compose() -> Callable:
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from motion_rvq.train import CONFIG_DIR
+    from motion_rvq.cli.common import CONFIG_DIR
 
     def composed(config_name: str, *overrides: str, outside_run: bool = False):
         GlobalHydra.instance().clear()

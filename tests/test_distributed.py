@@ -39,8 +39,8 @@ def train(rvq: ResidualVectorQuantizer, batches, rank: int = 0, world: int = 1) 
     for z, mask in batches:
         half = z.shape[0] // world
         part = slice(rank * half, (rank + 1) * half)
-        _, tokens, _ = rvq(z[part], None if mask is None else mask[part])
-        depths.append((len(tokens), sum(int(n) for n in rvq.last_stats.restarted)))
+        _, tokens, _, stats = rvq.quantize(z[part], None if mask is None else mask[part])
+        depths.append((len(tokens), sum(int(n) for n in stats.restarted)))
     return depths
 
 
@@ -284,7 +284,7 @@ def validate(state: dict, data_dir: Path, **trainer_kwargs) -> dict[str, float]:
     """A real Lightning validation of a fresh module holding `state`, on a fresh datamodule."""
     import lightning as L
 
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.training.module import RVQVAEModule
 
     module = RVQVAEModule(model=TINY_MODEL, feature_dim=263)
     module.load_state_dict(state)
@@ -302,7 +302,7 @@ def validate(state: dict, data_dir: Path, **trainer_kwargs) -> dict[str, float]:
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:.*isinstance.treespec")
 def test_ddp_spawn_validation_metrics_equal_one_process_on_an_odd_number_of_motions(tmp_path):
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.training.module import RVQVAEModule
 
     data_dir = tmp_path / "synthetic"
     dm = odd_val_datamodule(data_dir)

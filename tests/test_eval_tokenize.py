@@ -45,8 +45,8 @@ def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, compose, tmp_pa
     import lightning as L
     from hydra.utils import instantiate
 
-    from motion_rvq.eval import run_eval
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.cli.eval import run_eval
+    from motion_rvq.training.module import RVQVAEModule
 
     ours = run_eval(compose("eval", "data=synthetic", f"ckpt_path={trained['ckpt']}", "split=val",
                             "repeats=1"), tmp_path)  # fmt: skip
@@ -66,7 +66,7 @@ def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, compose, tmp_pa
 def test_eval_normalises_with_the_checkpoints_statistics_not_the_datas(
     trained, compose, monkeypatch, tmp_path
 ):
-    from motion_rvq.eval import run_eval
+    from motion_rvq.cli.eval import run_eval
 
     data = tmp_path / "data"
     shutil.copytree(trained["data"] / "synthetic", data / "synthetic")
@@ -127,8 +127,8 @@ def test_tokenizer_uses_the_checkpoint_statistics(trained):
 
 
 def test_a_state_dict_that_does_not_fit_the_config_lists_the_keys(trained, tmp_path):
-    from motion_rvq.checkpointing import CheckpointError
     from motion_rvq.inference import load_tokenizer
+    from motion_rvq.training.checkpoints import CheckpointError
 
     ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
     ckpt["hyper_parameters"]["model"]["num_embeddings"] = 64
@@ -139,7 +139,8 @@ def test_a_state_dict_that_does_not_fit_the_config_lists_the_keys(trained, tmp_p
 
 
 def test_missing_ckpt_path_is_a_clear_error(trained, compose, commands, tmp_path):
-    from motion_rvq.eval import EvalConfigError, run_eval
+    from motion_rvq.cli.eval import run_eval
+    from motion_rvq.protocol import EvalConfigError
 
     with pytest.raises(EvalConfigError, match="ckpt_path is required"):
         run_eval(compose("eval", "data=synthetic"), tmp_path)

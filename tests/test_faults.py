@@ -16,15 +16,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from motion_rvq.checkpointing import (
+from motion_rvq.cli.common import CONFIG_DIR
+from motion_rvq.config.checks import check_overrides, validate_config
+from motion_rvq.config.schema import ConfigError
+from motion_rvq.training.checkpoints import (
     CheckpointError,
     check_compatible,
     choose_resume_checkpoint,
     incompatibilities,
     load_checkpoint,
 )
-from motion_rvq.config_checks import ConfigError, check_overrides, validate_config
-from motion_rvq.train import CONFIG_DIR
 
 ROOT = Path(__file__).resolve().parent.parent
 NO_SUMMARY = ["callbacks.num_render_motions=1", "trainer.enable_model_summary=false"]
@@ -209,7 +210,7 @@ def test_truncated_corrupted_and_pickled_checkpoints_name_the_file(run, tmp_path
 
 
 def test_a_checkpoint_of_another_config_names_the_mismatching_keys(run):
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.training.module import RVQVAEModule
 
     checkpoint = load_checkpoint(run / "checkpoints" / "last.ckpt")
     model = dict(checkpoint["hyper_parameters"]["model"], num_embeddings=64)

@@ -1,10 +1,10 @@
 """The RVQ-VAE through its public API: shapes, gradients, codebook behaviour, padding, tokens."""
 
 import itertools
+from collections.abc import Callable
 
 import pytest
 import torch
-from conftest import smooth_motion, wave_motion
 
 from motion_rvq import RVQVAE, compute_rvq_loss
 
@@ -19,16 +19,22 @@ def codebook_state(model: RVQVAE) -> dict[str, torch.Tensor]:
     return {k: v.clone() for k, v in model.quantizer.state_dict().items()}
 
 
-def train_briefly(model: RVQVAE, steps: int = 40, seed: int = 0) -> None:
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    model.train()
-    for i in range(steps):
-        x = wave_motion(16, model.input_dim, 32, seed=seed + i)
-        recon, _, commit = model(x)
-        loss, _ = compute_rvq_loss(recon, x, commit)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+@pytest.fixture
+def train_briefly(wave_motion) -> Callable[..., None]:
+    """train_briefly(model, steps=40, seed=0): AdamW steps on wave motion."""
+
+    def train(model: RVQVAE, steps: int = 40, seed: int = 0) -> None:
+        opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+        model.train()
+        for i in range(steps):
+            x = wave_motion(16, model.input_dim, 32, seed=seed + i)
+            recon, _, commit = model(x)
+            loss, _ = compute_rvq_loss(recon, x, commit)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    return train
 
 
 @pytest.mark.parametrize("frames", [64, 50, 196])
@@ -52,7 +58,7 @@ def test_outputs_have_the_contract_shapes_and_dtypes(frames):
 
 
 @pytest.mark.parametrize("dropout", [0.0, 1.0])
-def test_encoder_gradient_equals_decoder_input_gradient(dropout):
+def test_encoder_gradient_equals_decoder_input_gradient(dropout, smooth_motion):
     model = small_model(quantization_dropout=dropout)
     model.train()
     seen = {}
@@ -76,7 +82,7 @@ def test_encoder_gradient_equals_decoder_input_gradient(dropout):
         assert len(actives) > 1
 
 
-def test_commitment_gradient_matches_autograd_reference():
+def test_commitment_gradient_matches_autograd_reference(smooth_motion):
     model = small_model(quantization_dropout=0.0)
     model.train()
     model(smooth_motion(4, 12, 32))  # initialise the codebooks
@@ -101,7 +107,7 @@ def test_commitment_gradient_matches_autograd_reference():
     torch.testing.assert_close(z.grad, z_ref.grad, rtol=1e-4, atol=1e-7)
 
 
-def test_training_moves_codebooks_and_eval_does_not():
+def test_training_moves_codebooks_and_eval_does_not(smooth_motion):
     model = small_model()
     model.train()
     model(smooth_motion(8, 12, 32, seed=1))
@@ -118,7 +124,7 @@ def test_training_moves_codebooks_and_eval_does_not():
     assert torch.equal(first, second)
 
 
-def test_tokens_decode_to_the_eval_reconstruction_and_prefixes_decode():
+def test_tokens_decode_to_the_eval_reconstruction_and_prefixes_decode(smooth_motion, train_briefly):
     model = small_model()
     train_briefly(model, steps=5)
     model.eval()
@@ -133,7 +139,7 @@ def test_tokens_decode_to_the_eval_reconstruction_and_prefixes_decode():
         ]
 
 
-def test_error_falls_as_layers_are_added_after_training():
+def test_error_falls_as_layers_are_added_after_training(wave_motion, train_briefly):
     model = small_model(quantization_dropout=0.5)
     train_briefly(model, steps=80)
     model.eval()
@@ -145,7 +151,7 @@ def test_error_falls_as_layers_are_added_after_training():
 
 
 @pytest.mark.parametrize("frames", [64, 50])
-def test_padding_does_not_change_real_frames_in_eval(frames):
+def test_padding_does_not_change_real_frames_in_eval(frames, smooth_motion, train_briefly):
     model = small_model()
     train_briefly(model, steps=3)
     model.eval()
@@ -169,7 +175,7 @@ def test_padding_does_not_change_real_frames_in_eval(frames):
     ]
 
 
-def test_padded_values_change_no_loss_term_and_no_codebook_statistic():
+def test_padded_values_change_no_loss_term_and_no_codebook_statistic(smooth_motion):
     x = smooth_motion(3, 12, 40, seed=7)
     mask = torch.ones(3, 40, dtype=torch.bool)
     mask[1, 25:] = False
@@ -183,11 +189,11 @@ def test_padded_values_change_no_loss_term_and_no_codebook_statistic():
         xb[~mask.unsqueeze(1).expand_as(xb)] = garbage
         parts_seen = []
         for _ in range(3):
-            recon, _, commit = model(xb, mask=mask)
+            recon, _, commit, quantizer_stats = model.reconstruct(xb, mask=mask)
             recon = recon + (~mask).unsqueeze(1) * garbage  # garbage in the prediction's padding too
             _, parts = compute_rvq_loss(recon, xb, commit, mask=mask)
             parts_seen.append(parts)
-        stats = [c.clone() for c in model.quantizer.last_stats.counts]
+        stats = [c.clone() for c in quantizer_stats.counts]
         results.append(
             (codebook_state(model), {k: v for k, v in model.state_dict().items()}, parts_seen, stats)
         )
@@ -216,7 +222,7 @@ def test_quantization_dropout_draws_every_depth_in_training_only():
     assert {len(always(torch.randn(2, 12, 16))[1]) for _ in range(10)} == {6}
 
 
-def test_state_dict_round_trip_gives_an_identical_model_and_next_step():
+def test_state_dict_round_trip_gives_an_identical_model_and_next_step(smooth_motion, train_briefly):
     model = small_model()
     train_briefly(model, steps=3)
     clone = small_model()

@@ -26,14 +26,8 @@ from hypothesis.extra import numpy as hnp
 from test_datamodule import D, write_motion_dir
 
 from datamodules import MotionDataError, MotionDataModule, MotionDataWarning
-from datamodules.dataset import (
-    BadMotionFile,
-    MemmapFeatures,
-    check_motion_file,
-    read_motion,
-    read_npy_header,
-    read_stats_file,
-)
+from datamodules.dataset import MemmapFeatures
+from datamodules.npy import BadMotionFile, check_motion_file, read_motion, read_npy_header, read_stats_file
 
 FUZZ = settings(
     derandomize=True,

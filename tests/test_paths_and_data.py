@@ -144,8 +144,8 @@ def test_a_data_dir_whose_parent_does_not_exist_is_rejected_before_training(comm
 
 
 def test_eval_and_tokenize_reject_it_too_and_so_does_a_climb_out_of_the_cache(compose, data_cache, tmp_path):
-    from motion_rvq.config_checks import ConfigError
-    from motion_rvq.eval import make_datamodule
+    from motion_rvq.config.schema import ConfigError
+    from motion_rvq.runs.data import make_datamodule
 
     for data_dir in (tmp_path / "no" / "such" / "demo", f"{data_cache}/../../no-such-{tmp_path.name}/x/demo"):
         for config in ("eval", "tokenize"):
@@ -172,8 +172,8 @@ def bad_copy(trained: dict, tmp_path: Path, line: str) -> Path:
 
 
 def test_eval_and_tokenize_refuse_an_escaping_split_name_and_write_nothing(compose, trained, tmp_path):
-    from motion_rvq.eval import run_eval
-    from motion_rvq.tokenize import run_tokenize
+    from motion_rvq.cli.eval import run_eval
+    from motion_rvq.cli.tokenize import run_tokenize
 
     data = bad_copy(trained, tmp_path, "../../outside/evil")
     out = tmp_path / "tok" / "O"  # O/../../outside/evil.npy is tmp_path/outside/evil.npy, a real motion
@@ -188,8 +188,8 @@ def test_eval_and_tokenize_refuse_an_escaping_split_name_and_write_nothing(compo
 
 
 def test_tokenize_never_overwrites_a_source_motion(compose, trained, tmp_path):
-    from motion_rvq.eval import EvalConfigError
-    from motion_rvq.tokenize import run_tokenize
+    from motion_rvq.cli.tokenize import run_tokenize
+    from motion_rvq.protocol import EvalConfigError
 
     data = bad_copy(trained, tmp_path, "placeholder")
     first = (data / "test.txt").read_text().split()[0]
@@ -216,7 +216,7 @@ def test_tokenize_never_overwrites_a_source_motion(compose, trained, tmp_path):
 
 @pytest.mark.parametrize("name", [n for n in ESCAPING if n != "..npy"])  # split files drop a .npy, --name not
 def test_render_refuses_a_name_with_path_parts(trained, tmp_path, capsys, name):
-    from motion_rvq.render_cli import main as render_main
+    from motion_rvq.cli.render import main as render_main
 
     data = trained["data"]
     real = sorted((data / "new_joint_vecs").glob("*.npy"))[0]
@@ -235,7 +235,7 @@ def test_render_refuses_a_name_with_path_parts(trained, tmp_path, capsys, name):
 
 
 def test_summarize_writes_only_its_files_under_the_sweep_dir(tmp_path, capsys):
-    from motion_rvq.summarize import main as summarize_main
+    from motion_rvq.cli.summarize import main as summarize_main
 
     sweep = tmp_path / "deep" / "sweep"
     for num, value in enumerate(("../../../evil", "/tmp/evil", "a/b")):
@@ -272,9 +272,9 @@ def test_eval_defaults_to_the_data_the_checkpoint_was_trained_on(commands, train
 
 
 def test_tokenize_defaults_to_it_too_and_an_explicit_data_wins(compose, trained, tmp_path):
-    from motion_rvq.eval import choose_data
+    from motion_rvq.cli.tokenize import run_tokenize
     from motion_rvq.inference import load_tokenizer
-    from motion_rvq.tokenize import run_tokenize
+    from motion_rvq.runs.data import choose_data
 
     args = [f"ckpt_path={trained['ckpt']}", f"out_dir={tmp_path / 'O'}"]
     index = run_tokenize(compose("tokenize", *args, outside_run=True), overrides=args)
@@ -293,8 +293,8 @@ def test_tokenize_defaults_to_it_too_and_an_explicit_data_wins(compose, trained,
 
 
 def test_a_checkpoint_copied_away_from_its_run_still_reads_its_own_data(compose, trained, tmp_path):
-    from motion_rvq.eval import choose_data
-    from motion_rvq.inference import find_run_config, load_tokenizer
+    from motion_rvq.inference import load_tokenizer
+    from motion_rvq.runs.data import choose_data, find_run_config
 
     lone = tmp_path / "last.ckpt"
     shutil.copy(trained["ckpt"], lone)
@@ -312,8 +312,8 @@ def test_an_older_checkpoint_without_data_or_run_config_falls_back_to_the_defaul
 ):
     import torch
 
-    from motion_rvq.eval import choose_data
     from motion_rvq.inference import load_tokenizer
+    from motion_rvq.runs.data import choose_data
 
     checkpoint = torch.load(trained["ckpt"], weights_only=True)
     for key in ("data", "data_name"):  # as motion-rvq-train wrote them before it saved the data

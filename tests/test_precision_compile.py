@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from datamodules import MotionDataModule
-from motion_rvq.module import RVQVAEModule
+from motion_rvq.training.module import RVQVAEModule
 
 TINY_MODEL = dict(input_dim=263, output_dim=263, latent_dim=32, hidden_dim=64, num_embeddings=32)
 

@@ -269,8 +269,8 @@ class OpensAFile:
 def test_a_checkpoint_that_needs_pickle_is_refused_everywhere_and_never_unpickled(
     commands, checkpoint, tiny_training, tmp_path
 ):
-    from motion_rvq.checkpointing import CheckpointError
     from motion_rvq.inference import load_tokenizer
+    from motion_rvq.training.checkpoints import CheckpointError
 
     marker = tmp_path / "unpickled"
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
@@ -307,7 +307,7 @@ def test_model_compile_true_uses_inductor_on_the_cpu_with_the_same_outputs(tmp_p
     which keeps the compile to a few tens of seconds on 2 cores."""
     from torch._dynamo.utils import counters
 
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.training.module import RVQVAEModule
 
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "inductor"))
     tiny = dict(input_dim=263, output_dim=263, latent_dim=32, hidden_dim=64, num_embeddings=32)

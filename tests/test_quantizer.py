@@ -96,14 +96,12 @@ def test_a_collapsed_codebook_recovers_high_usage_within_a_few_steps():
     for layer in rvq.layers:  # collapse: one code at the data, every other code far away
         set_codebook(layer, collapsed)
     rvq.eval()
-    rvq(data())
-    assert [float(u) for u in rvq.last_stats.usage()] == [1 / 64, 1 / 64]
+    assert [float(u) for u in rvq.quantize(data()).stats.usage()] == [1 / 64, 1 / 64]
     rvq.train()
     for _ in range(3):
         rvq(data())
     rvq.eval()
-    rvq(data())
-    usage = [float(u) for u in rvq.last_stats.usage()]
+    usage = [float(u) for u in rvq.quantize(data()).stats.usage()]
     assert min(usage) > 0.8, usage
 
 
@@ -122,8 +120,7 @@ def test_statistics_report_perplexity_usage_and_restarts_per_layer():
     assert abs(float(code_perplexity(torch.ones(8))) - 8.0) < 1e-4
     rvq = ResidualVectorQuantizer(dim=4, num_quantizers=3, num_embeddings=8, quantization_dropout=0.0)
     rvq.train()
-    rvq(torch.randn(2, 4, 16))
-    stats = rvq.last_stats
+    stats = rvq.quantize(torch.randn(2, 4, 16)).stats
     assert len(stats.counts) == 3 and all(int(c.sum()) == 32 for c in stats.counts)
     assert len(stats.restarted) == 3 and all(0 <= int(r) <= 8 for r in stats.restarted)
     assert len(stats.perplexity()) == 3 and all(1 <= float(p) <= 8 for p in stats.perplexity())
@@ -134,10 +131,10 @@ def test_masked_steps_are_zero_in_the_output_and_minus_one_in_the_tokens():
     rvq.train()
     z = torch.randn(2, 4, 6)
     mask = torch.tensor([[1, 1, 1, 1, 1, 1], [1, 1, 1, 0, 0, 0]], dtype=torch.bool)
-    q, tokens, _ = rvq(z, mask)
+    q, tokens, _, stats = rvq.quantize(z, mask)
     assert float(q[1, :, 3:].abs().max()) == 0.0
     assert all(t[1, 3:].tolist() == [-1, -1, -1] and int(t[0].min()) >= 0 for t in tokens)
-    assert all(int(c.sum()) == 9 for c in rvq.last_stats.counts)
+    assert all(int(c.sum()) == 9 for c in stats.counts)
     rvq.eval()  # training moved the codebooks after assigning; decode what eval assigns now
     q, tokens, _ = rvq(z, mask)
     torch.testing.assert_close(rvq.decode(tokens), q, rtol=0, atol=1e-5)

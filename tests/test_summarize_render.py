@@ -14,9 +14,9 @@ import pytest
 from PIL import Image
 
 from datamodules.synthetic import generate_motion
+from motion_rvq.cli.render import main as render_main
+from motion_rvq.cli.summarize import main as summarize_main
 from motion_rvq.features import joints_to_features
-from motion_rvq.render_cli import main as render_main
-from motion_rvq.summarize import main as summarize_main
 
 TINY = [
     "data=synthetic",

@@ -16,18 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datamodules import MotionDataModule, builders, demo, synthetic
-from datamodules.builders import build, expected_manifest, is_complete, read_manifest
-from datamodules.demo import (
-    build_demo_dataset,
-    clip_joints,
-    clip_paths,
-    heading_angle,
-    load_clips,
-    parse_clip,
-    resample,
-    window_bounds,
-)
+from datamodules import MotionDataModule, demo, synthetic
+from datamodules import cache as builders
+from datamodules.builders import build
+from datamodules.cache import expected_manifest, is_complete, read_manifest
+from datamodules.deepmimic import clip_joints, clip_paths, heading_angle, load_clips, parse_clip, resample
+from datamodules.demo import build_demo_dataset, window_bounds
 from datamodules.stats import compute_mean_std
 from datamodules.synthetic import KINDS, build_synthetic_dataset, generate_motion, generate_motions
 from motion_rvq.features import (

@@ -200,8 +200,8 @@ def test_metrics_json_says_running_from_the_start_of_training(tmp_path, compose)
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    from motion_rvq.callbacks import MetricsJson
-    from motion_rvq.module import RVQVAEModule
+    from motion_rvq.training.callbacks import MetricsJson
+    from motion_rvq.training.module import RVQVAEModule
 
     seen = {}
 
@@ -226,7 +226,7 @@ def test_metrics_json_says_running_from_the_start_of_training(tmp_path, compose)
 
 
 def test_swept_overrides_are_those_the_sweep_command_does_not_give_as_they_are():
-    from motion_rvq.logging import run_name, swept_overrides
+    from motion_rvq.training.logging import run_name, swept_overrides
 
     sweep = ["+sweep=depth", "debug=smoke", "loss.vel_weight=0,1"]
     job = ["model.num_quantizers=4", "+sweep=depth", "debug=smoke", "loss.vel_weight=1"]
@@ -240,7 +240,7 @@ def test_swept_overrides_are_those_the_sweep_command_does_not_give_as_they_are()
 
 
 def test_table_hparams_order_and_group_choices():
-    from motion_rvq.logging import flatten_config, table_hparams
+    from motion_rvq.training.logging import flatten_config, table_hparams
 
     flat = flatten_config(
         {
@@ -272,7 +272,7 @@ def test_table_hparams_order_and_group_choices():
 def test_resume_finds_the_tensorboard_run_written_before(tmp_path):
     from torch.utils.tensorboard import SummaryWriter
 
-    from motion_rvq.logging import tensorboard_version
+    from motion_rvq.training.logging import tensorboard_version
 
     root = tmp_path / "tensorboard"
     assert tensorboard_version(root, "model.num_quantizers=2", resuming=True) == "model.num_quantizers=2"
@@ -331,7 +331,7 @@ def test_log_records_print_above_a_live_rich_bar(capsys):
     from rich.console import Console
     from rich.progress import Progress
 
-    from motion_rvq.logging import LogsAboveBar
+    from motion_rvq.training.logging import LogsAboveBar
 
     log = logging.getLogger("motion_rvq.test_bar")
     handler = logging.StreamHandler(sys.stdout)  # as Hydra's console handler: the stream it was given

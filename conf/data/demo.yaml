@@ -1,4 +1,4 @@
-# Real motion capture (DeepMimic clips), built once by datamodules/builders.py through the project's
+# Real motion capture (DeepMimic clips), built once by datamodules/demo.py through the project's
 # own feature pipeline and cached in data_dir. The default data: a training in minutes on a CPU.
 # Train on random 64-frame windows; validate on whole motions (see datamodules/datamodule.py).
 _target_: datamodules.MotionDataModule

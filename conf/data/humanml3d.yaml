@@ -1,4 +1,4 @@
-# HumanML3D (shared/spec/humanml3d.md): 263-dim SMPL-22 features at 20 fps. Never shipped (AMASS
+# HumanML3D (Guo et al., CVPR 2022): 263-dim SMPL-22 features at 20 fps. Never shipped (AMASS
 # terms): point data.data_dir at your own copy (new_joint_vecs/, train.txt, val.txt, test.txt,
 # Mean.npy, Std.npy). MoMask's tokenizer training: batch 256 of 64-frame windows, motions shorter
 # than the window left out; the evaluation keeps 40 <= T < 200 frames, at most 196.

@@ -1,6 +1,6 @@
-# KIT-ML (shared/spec/humanml3d.md): 3,911 motions, 21 joints, 251 dims, 12.5 fps, positions in
+# KIT-ML (Plappert et al. 2016): 3,911 motions, 21 joints, 251 dims, 12.5 fps, positions in
 # millimetres. Not shipped: point data.data_dir at your own copy (HumanML3D layout).
-# MoMask's KIT settings (shared/spec/anchors.md): batch 512 of 64-frame windows, 20 epochs,
+# MoMask's KIT settings (Guo et al., CVPR 2024): batch 512 of 64-frame windows, 20 epochs,
 # quantization dropout 0.5 (model.quantization_dropout=0.5 and trainer.max_epochs=20 go with it).
 # The text-to-motion loaders keep KIT motions of at least 24 frames (40 for HumanML3D).
 _target_: datamodules.MotionDataModule

@@ -8,4 +8,4 @@ job:
   chdir: false
 callbacks:
   sweep_status:
-    _target_: motion_rvq.sweeps.SweepStatus
+    _target_: motion_rvq.runs.sweeps.SweepStatus

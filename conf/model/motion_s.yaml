@@ -1,16 +1,10 @@
-# The seed card's Motion-S RVQ-VAE.
+# The seed card's Motion-S RVQ-VAE: RVQVAE's arguments at their defaults (the model schema reads
+# them from motion_rvq/model/rvqvae.py), on the data's features; model.<argument>=value sets one.
+# compile: torch.compile of encoder and decoder, in place (checkpoints are the same either way):
+# false, true (inductor) or a torch.compile backend name. Not part of the saved model config.
+defaults:
+  - /schema/model@_here_
+  - _self_
+
 input_dim: ${data.feature_dim}
 output_dim: ${data.feature_dim}
-latent_dim: 256
-downsampling_ratio: 4
-num_quantizers: 6
-num_embeddings: 512
-commitment_cost: 1.0
-decay: 0.99
-quantization_dropout: 0.2
-hidden_dim: 512
-num_layers: 4
-dead_code_threshold: 1.0
-# torch.compile of encoder and decoder, in place (checkpoints are the same either way): false,
-# true (inductor) or a torch.compile backend name. Not part of the saved model config.
-compile: false

@@ -1,8 +1,8 @@
-lr: 2.0e-4
-betas: [0.9, 0.99]
-weight_decay: 0.0
-warmup_steps: 50        # linear warm-up (MoMask: 2000 at batch 256)
-schedule: constant      # constant | cosine | step
-milestones: []          # for schedule=step: steps at which lr *= gamma
-gamma: 0.1
-min_lr_ratio: 0.0       # for schedule=cosine
+# AdamW (lr, betas, weight_decay), a linear warm-up over warmup_steps, then schedule: constant |
+# cosine (down to min_lr_ratio * lr) | step (lr *= gamma at each of milestones, in steps).
+# The other keys at the optim schema's defaults (OptimConfig in motion_rvq/config/schema.py).
+defaults:
+  - /schema/optim@_here_
+  - _self_
+
+warmup_steps: 50        # MoMask: 2000 at batch 256

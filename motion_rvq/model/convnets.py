@@ -1,4 +1,4 @@
-"""The seed card's convolutional encoder and decoder.
+"""The Motion-S RVQ-VAE's convolutional encoder and decoder.
 
 Each block is Conv1d(kernel 3) -> ReLU -> BatchNorm, the BatchNorm counting real frames only
 and zeroing padded ones, so padding never reaches a real frame through the next kernel.
@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from motion_rvq._checks import check_int, check_power_of_two
-from motion_rvq.model.masking import downsample_mask, upsample_mask
+from motion_rvq.checks import check_int, check_power_of_two
+from motion_rvq.model.masking import as_channel_mask, downsample_mask, upsample_mask
 from motion_rvq.model.norm import MaskedBatchNorm1d
 
 
@@ -117,4 +117,4 @@ class MotionDecoder(nn.Module):
                 mask = upsample_mask(mask)
             q = block(q, mask)
         y = self.out(q)
-        return y if mask is None else y * mask.unsqueeze(1).to(y.dtype)
+        return y if mask is None else y * as_channel_mask(mask, y.dtype)

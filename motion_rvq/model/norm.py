@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from motion_rvq import distributed
+from motion_rvq.model.masking import as_channel_mask
 
 
 class MaskedBatchNorm1d(nn.Module):
@@ -38,31 +39,22 @@ class MaskedBatchNorm1d(nn.Module):
         return f"{self.num_features}, eps={self.eps}, momentum={self.momentum}"
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        m = None if mask is None else mask.unsqueeze(1).to(x.dtype)  # (B, 1, N)
-        if not self.training:
-            y = F.batch_norm(
-                x, self.running_mean, self.running_var, self.weight, self.bias, False, self.momentum, self.eps
-            )
-            return y if m is None else y * m
-        if distributed.world_size() > 1:
+        m = as_channel_mask(mask, x.dtype)  # (B, 1, N)
+        train = self.training
+        if train and distributed.world_size() > 1:
             return self._synchronised(x, m)
-        if m is None:
+        if train and m is not None:
+            mean, var, count = masked_moments(at_least_float32(x), at_least_float32(m))
+            self._update_running_stats(mean, var, count)
+            scale = self.weight * torch.rsqrt(var + self.eps)
+            shift = self.bias - mean * scale
+            return torch.addcmul(shift[None, :, None], x, scale[None, :, None]) * m
+        if train:  # every frame real: torch's batch norm, as in eval
             self.num_batches_tracked.add_(1)
-            return F.batch_norm(
-                x,
-                self.running_mean,
-                self.running_var,
-                self.weight,
-                self.bias,
-                True,
-                self.momentum,
-                self.eps,
-            )
-        mean, var, count = masked_moments(at_least_float32(x), at_least_float32(m))
-        self._update_running_stats(mean, var, count)
-        scale = self.weight * torch.rsqrt(var + self.eps)
-        shift = self.bias - mean * scale
-        return torch.addcmul(shift[None, :, None], x, scale[None, :, None]) * m
+        y = F.batch_norm(
+            x, self.running_mean, self.running_var, self.weight, self.bias, train, self.momentum, self.eps
+        )
+        return y if m is None else y * m
 
     @torch.compiler.disable  # collectives: run eagerly, also inside a compiled encoder / decoder
     def _synchronised(self, x: Tensor, m: Tensor | None) -> Tensor:

@@ -3,23 +3,24 @@
 `VectorQuantizer` is one codebook: nearest code, EMA update, initialisation from data and the
 restart of dead codes. `ResidualVectorQuantizer` runs a stack of them on successive residuals
 with quantization dropout, and passes the gradient through one straight-through estimator on
-the summed code (contract deviation 1).
+the summed code: the encoder's gradient from the reconstruction is the decoder's input gradient.
 
 Everything here computes in float32, also under autocast. Vectors are handled as a compact
 (M, d) matrix of the real latent steps only, so padding never enters a distance, a statistic
-or the commitment loss (contract deviation 2).
+or the commitment loss.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from motion_rvq import distributed
-from motion_rvq._checks import check_float, check_int
+from motion_rvq.checks import check_float, check_int
 from motion_rvq.model.masking import check_mask
 
 
@@ -119,8 +120,12 @@ class Workspace:
             self._buffers[name] = buf
         return buf[:numel].view(shape)
 
-    def clear(self) -> None:
-        self._buffers.clear()
+
+def check_latent(z: Tensor, mask: Tensor | None, dim: int) -> Tensor | None:
+    """Validate latents z (B, dim, n) and their mask (B, n); return the mask as bool (or None)."""
+    if z.dim() != 3 or z.shape[1] != dim:
+        raise ValueError(f"z has shape {tuple(z.shape)}: expected (batch, latent_dim={dim}, steps)")
+    return check_mask(mask, z.shape[0], z.shape[2])
 
 
 # --------------------------------------------------------------------------- one codebook
@@ -139,22 +144,20 @@ class VectorQuantizer(nn.Module):
         self,
         dim: int = 256,
         num_embeddings: int = 512,
-        decay: float = 0.99,
         commitment_cost: float = 1.0,
-        eps: float = 1e-5,
+        decay: float = 0.99,
         dead_code_threshold: float = 1.0,
+        eps: float = 1e-5,
     ) -> None:
         super().__init__()
         self.dim = check_int("latent_dim", dim, 1)
         self.num_embeddings = check_int("num_embeddings", num_embeddings, 2)
+        self.commitment_cost = check_float("commitment_cost", commitment_cost, 0.0, math.inf, high_open=True)
         self.decay = check_float("decay", decay, 0.0, 1.0, high_open=True)
-        self.commitment_cost = check_float(
-            "commitment_cost", commitment_cost, 0.0, float("inf"), high_open=True
+        self.dead_code_threshold = check_float(
+            "dead_code_threshold", dead_code_threshold, 0.0, math.inf, high_open=True
         )
         self.eps = check_float("eps", eps, 0.0, 1.0)
-        self.dead_code_threshold = check_float(
-            "dead_code_threshold", dead_code_threshold, 0.0, float("inf"), high_open=True
-        )
         self.register_buffer("codebook", torch.randn(num_embeddings, dim))
         self.register_buffer("cluster_size", torch.ones(num_embeddings))
         self.register_buffer("embed_sum", self.codebook.clone())
@@ -206,7 +209,7 @@ class VectorQuantizer(nn.Module):
         """
         counts = torch.bincount(idx, minlength=self.num_embeddings)
         sums = torch.zeros_like(self.embed_sum).index_add_(0, idx, x)
-        distributed.all_reduce_sum_(counts, sums)  # the global batch's statistics (deviation 5)
+        distributed.all_reduce_sum_(counts, sums)  # the global batch's, the same on every rank
         ema_inplace(self.cluster_size, counts.to(self.cluster_size.dtype), self.decay)
         ema_inplace(self.embed_sum, sums, self.decay)
         self.codebook.copy_(self.embed_sum / laplace_smoothing(self.cluster_size, self.eps).unsqueeze(1))
@@ -247,9 +250,7 @@ class VectorQuantizer(nn.Module):
 
     def forward(self, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """z (B, d, n) -> (quantized (B, d, n), indices (B, n) with -1 at padding, commitment loss)."""
-        if z.dim() != 3 or z.shape[1] != self.dim:
-            raise ValueError(f"z has shape {tuple(z.shape)}: expected (batch, latent_dim={self.dim}, steps)")
-        mask = check_mask(mask, z.shape[0], z.shape[2])
+        mask = check_latent(z, mask, self.dim)
         q, tokens, commit = residual_quantize(z, mask, [self], update=self.training, workspace=self.workspace)
         return q, tokens[0], commit
 
@@ -257,7 +258,7 @@ class VectorQuantizer(nn.Module):
 # --------------------------------------------------------------------------- the residual stack
 @dataclass
 class QuantizerStats:
-    """What the last forward saw, per active layer: code counts (K,) and codes restarted."""
+    """What one call saw, per active layer: code counts (K,) and codes restarted."""
 
     counts: list[Tensor]
     restarted: list[Tensor]
@@ -267,6 +268,15 @@ class QuantizerStats:
 
     def usage(self) -> list[Tensor]:
         return [code_usage(c) for c in self.counts]
+
+
+class QuantizerOutput(NamedTuple):
+    """One call of the residual quantizer: what `forward` returns, and the layers' statistics."""
+
+    quantized: Tensor  # (B, d, n), the sum of the active layers' codes, 0 at padded steps
+    tokens: list[Tensor]  # one (B, n) index tensor per active layer, -1 at padded steps
+    commit: Tensor  # the commitment loss (scalar)
+    stats: QuantizerStats
 
 
 class _ResidualSTE(torch.autograd.Function):
@@ -362,7 +372,7 @@ class ResidualVectorQuantizer(nn.Module):
 
     In training, with probability `quantization_dropout` only the first k ~ U{1..V+1} layers
     are active for the batch. Eval always uses every layer and changes no buffer.
-    After each forward `last_stats` holds per-layer code counts and restart counts.
+    `quantize` returns a call's result with its per-layer code counts and restarts.
     """
 
     def __init__(
@@ -370,8 +380,8 @@ class ResidualVectorQuantizer(nn.Module):
         dim: int = 256,
         num_quantizers: int = 6,
         num_embeddings: int = 512,
-        decay: float = 0.99,
         commitment_cost: float = 1.0,
+        decay: float = 0.99,
         quantization_dropout: float = 0.2,
         dead_code_threshold: float = 1.0,
         eps: float = 1e-5,
@@ -380,10 +390,16 @@ class ResidualVectorQuantizer(nn.Module):
         self.num_quantizers = check_int("num_quantizers", num_quantizers, 1)
         self.quantization_dropout = check_float("quantization_dropout", quantization_dropout, 0.0, 1.0)
         self.layers = nn.ModuleList(
-            VectorQuantizer(dim, num_embeddings, decay, commitment_cost, eps, dead_code_threshold)
+            VectorQuantizer(
+                dim,
+                num_embeddings=num_embeddings,
+                commitment_cost=commitment_cost,
+                decay=decay,
+                dead_code_threshold=dead_code_threshold,
+                eps=eps,
+            )
             for _ in range(num_quantizers)
         )
-        self.last_stats = QuantizerStats([], [])
         self.workspace = Workspace()
 
     @property
@@ -392,37 +408,35 @@ class ResidualVectorQuantizer(nn.Module):
 
     def draw_num_active(self) -> int:
         """How many layers this training batch uses (quantization dropout)."""
-        active = self.num_quantizers
-        if (
-            self.training
-            and self.quantization_dropout > 0
-            and float(torch.rand(())) < self.quantization_dropout
-        ):
+        active, p = self.num_quantizers, self.quantization_dropout
+        if self.training and p > 0 and float(torch.rand(())) < p:
             active = int(torch.randint(1, self.num_quantizers + 1, ()))
         if self.training and distributed.world_size() > 1:  # every rank takes rank 0's draw
             device = self.layers[0].codebook.device
             active = int(distributed.broadcast_(torch.tensor([active], device=device)))
         return active
 
-    def forward(self, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor, list[Tensor], Tensor]:
+    def quantize(self, z: Tensor, mask: Tensor | None = None) -> QuantizerOutput:
+        """The call `self(z, mask)` (forward hooks see it) with its per-layer statistics."""
+        stats = QuantizerStats([], [])
+        return QuantizerOutput(*self(z, mask, stats=stats), stats)
+
+    def forward(
+        self, z: Tensor, mask: Tensor | None = None, *, stats: QuantizerStats | None = None
+    ) -> tuple[Tensor, list[Tensor], Tensor]:
         """z (B, d, n), mask (B, n) bool -> (q (B, d, n), tokens: one (B, n) per active layer, commit).
 
         q is the sum of the active layers' codes in value and z in gradient; padded steps are 0
-        in q and -1 in the tokens.
+        in q and -1 in the tokens. `stats`, when given, receives each active layer's statistics.
         """
-        self._check_latent(z, mask)
-        mask = check_mask(mask, z.shape[0], z.shape[2])
-        active = self.layers[: self.draw_num_active()]
-        self.last_stats = QuantizerStats([], [])
-        return residual_quantize(
-            z, mask, list(active), update=self.training, stats=self.last_stats, workspace=self.workspace
-        )
+        mask = check_latent(z, mask, self.layers[0].dim)
+        active = list(self.layers[: self.draw_num_active()])
+        return residual_quantize(z, mask, active, update=self.training, stats=stats, workspace=self.workspace)
 
     @torch.no_grad()
     def encode(self, z: Tensor, mask: Tensor | None = None, num_layers: int | None = None) -> list[Tensor]:
         """Indices (B, n) of the first `num_layers` layers (default all); no buffer changes."""
-        self._check_latent(z, mask)
-        mask = check_mask(mask, z.shape[0], z.shape[2])
+        mask = check_latent(z, mask, self.layers[0].dim)
         layers = list(self.layers[: num_layers or self.num_quantizers])
         return residual_quantize(z, mask, layers, update=False, workspace=self.workspace)[1]
 
@@ -448,8 +462,3 @@ class ResidualVectorQuantizer(nn.Module):
             codes = layer.lookup(flat.long())
             quantized = codes if quantized is None else quantized.add_(codes)
         return unflatten_steps(quantized, mask, b, n)
-
-    def _check_latent(self, z: Tensor, mask: Tensor | None) -> None:
-        dim = self.layers[0].dim
-        if z.dim() != 3 or z.shape[1] != dim:
-            raise ValueError(f"z has shape {tuple(z.shape)}: expected (batch, latent_dim={dim}, steps)")

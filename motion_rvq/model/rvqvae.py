@@ -2,22 +2,32 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from motion_rvq._checks import check_float, check_int, check_power_of_two
 from motion_rvq.model.convnets import MotionDecoder, MotionEncoder
-from motion_rvq.model.masking import check_mask
-from motion_rvq.model.quantizer import ResidualVectorQuantizer
+from motion_rvq.model.masking import as_channel_mask, check_mask
+from motion_rvq.model.quantizer import QuantizerStats, ResidualVectorQuantizer
+
+
+class Reconstruction(NamedTuple):
+    """One call of the RVQ-VAE: what `forward` returns, and the quantizer's per-layer statistics."""
+
+    recon: Tensor  # (B, D, N), zero at padded frames
+    tokens: list[Tensor]  # one (B, n) index tensor per active layer, -1 at padded steps
+    commit: Tensor  # the commitment loss (scalar)
+    stats: QuantizerStats
 
 
 class RVQVAE(nn.Module):
-    """Motion (B, D, N) -> tokens -> motion, as the seed card draws it.
+    """Motion (B, D, N) -> tokens -> motion: the Motion-S RVQ-VAE.
 
     N need not be a multiple of `downsampling_ratio`: the motion is zero-padded inside and N
     frames come back. `mask` (B, N) bool marks real frames; padded frames never influence real
-    ones, the codebooks or the losses, and come back as zeros.
+    ones, the codebooks or the losses, and come back as zeros. Each part checks its own arguments.
     """
 
     def __init__(
@@ -36,41 +46,37 @@ class RVQVAE(nn.Module):
         dead_code_threshold: float = 1.0,
     ) -> None:
         super().__init__()
-        check_int("input_dim", input_dim, 1)
-        check_int("output_dim", output_dim, 1)
-        check_int("latent_dim", latent_dim, 1)
-        check_power_of_two("downsampling_ratio", downsampling_ratio)
-        check_int("num_quantizers", num_quantizers, 1)
-        check_int("num_embeddings", num_embeddings, 2)
-        check_float("commitment_cost", commitment_cost, 0.0, float("inf"), high_open=True)
-        check_float("decay", decay, 0.0, 1.0, high_open=True)
-        check_float("quantization_dropout", quantization_dropout, 0.0, 1.0)
         self.input_dim = input_dim
         self.output_dim = output_dim
         self.downsampling_ratio = downsampling_ratio
-        self.encoder = MotionEncoder(input_dim, latent_dim, hidden_dim, downsampling_ratio, num_layers)
+        convnet = dict(latent_dim=latent_dim, hidden_dim=hidden_dim, num_layers=num_layers)
+        self.encoder = MotionEncoder(input_dim=input_dim, downsampling_ratio=downsampling_ratio, **convnet)
         self.quantizer = ResidualVectorQuantizer(
-            latent_dim,
-            num_quantizers,
-            num_embeddings,
-            decay,
-            commitment_cost,
-            quantization_dropout,
-            dead_code_threshold,
+            dim=latent_dim,
+            num_quantizers=num_quantizers,
+            num_embeddings=num_embeddings,
+            commitment_cost=commitment_cost,
+            decay=decay,
+            quantization_dropout=quantization_dropout,
+            dead_code_threshold=dead_code_threshold,
         )
-        self.decoder = MotionDecoder(output_dim, latent_dim, hidden_dim, downsampling_ratio, num_layers)
+        self.decoder = MotionDecoder(output_dim=output_dim, upsampling_ratio=downsampling_ratio, **convnet)
 
     @property
     def num_quantizers(self) -> int:
         return self.quantizer.num_quantizers
 
-    def forward(self, motion: Tensor, mask: Tensor | None = None) -> tuple[Tensor, list[Tensor], Tensor]:
-        """motion (B, D, N), mask (B, N) -> (recon (B, D, N), tokens per active layer (B, n), commit)."""
+    def reconstruct(self, motion: Tensor, mask: Tensor | None = None) -> Reconstruction:
+        """motion (B, D, N), mask (B, N) -> (recon, tokens per active layer, commit, quantizer stats)."""
         n_frames = motion.shape[-1] if motion.dim() == 3 else 0
         z, latent_mask = self._encode(motion, mask)
-        q, tokens, commit = self.quantizer(z, latent_mask)
+        q, tokens, commit, stats = self.quantizer.quantize(z, latent_mask)
         recon = self.decoder(q, latent_mask)[..., :n_frames]
-        return self._zero_padding(recon, mask), tokens, commit
+        return Reconstruction(self._zero_padding(recon, mask), tokens, commit, stats)
+
+    def forward(self, motion: Tensor, mask: Tensor | None = None) -> tuple[Tensor, list[Tensor], Tensor]:
+        """(recon, tokens, commit): `reconstruct` without the statistics."""
+        return self.reconstruct(motion, mask)[:3]
 
     @torch.no_grad()
     def encode_to_tokens(
@@ -109,27 +115,22 @@ class RVQVAE(nn.Module):
         return self.encoder(motion, mask)
 
     def _check_motion(self, motion: Tensor) -> None:
+        d = self.input_dim
         if not isinstance(motion, Tensor):
-            raise ValueError(
-                f"motion must be a torch.Tensor (B, {self.input_dim}, N), got {type(motion).__name__}"
-            )
+            raise ValueError(f"motion must be a torch.Tensor (B, {d}, N), got {type(motion).__name__}")
+        shape = tuple(motion.shape)
         if motion.dim() != 3:
+            raise ValueError(f"motion has shape {shape}: expected 3 dims (batch, input_dim={d}, frames)")
+        if shape[1] != d:
             raise ValueError(
-                f"motion has shape {tuple(motion.shape)}: expected 3 dims (batch, "
-                f"input_dim={self.input_dim}, frames)"
-            )
-        if motion.shape[1] != self.input_dim:
-            raise ValueError(
-                f"motion has shape {tuple(motion.shape)}: dim 1 must be input_dim={self.input_dim} "
+                f"motion has shape {shape}: dim 1 must be input_dim={d} "
                 "(features as channels: (batch, input_dim, frames))"
             )
-        if motion.shape[0] < 1 or motion.shape[2] < 1:
-            raise ValueError(
-                f"motion has shape {tuple(motion.shape)}: expected at least 1 sequence of >= 1 frame"
-            )
+        if shape[0] < 1 or shape[2] < 1:
+            raise ValueError(f"motion has shape {shape}: expected at least 1 sequence of >= 1 frame")
         if not motion.is_floating_point():
             raise ValueError(f"motion has dtype {motion.dtype}: expected a floating-point tensor")
 
     @staticmethod
     def _zero_padding(x: Tensor, mask: Tensor | None) -> Tensor:
-        return x if mask is None else x * mask.unsqueeze(1).to(x.dtype)
+        return x if mask is None else x * as_channel_mask(mask, x.dtype)

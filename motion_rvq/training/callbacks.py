@@ -1,25 +1,18 @@
-"""Training concerns kept out of the model: metrics.json, exact resume of RNG states, media."""
+"""Callbacks of a training run: metrics.json, the final validation, exact resume of the RNG states."""
 
 from __future__ import annotations
 
 import math
-import os
 import random
-import shutil
-import signal
-import threading
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
-import torch.distributed as dist
 
-from datamodules.io import save_json_atomic
-
-LAST_CKPT = "last.ckpt"
-PREVIOUS_CKPT = "previous.ckpt"
+from motion_rvq.atomic import save_json_atomic
+from motion_rvq.training.checkpoints import is_last_batch
 
 
 def scalar_metrics(
@@ -92,19 +85,6 @@ class ValidateAtEnd(L.Callback):
             trainer.should_stop = True
 
 
-def is_last_batch(trainer: L.Trainer, batch_idx: int) -> bool:
-    """True at the end of the run's last training batch (`max_steps` reached, or the last batch
-    of the last epoch)."""
-    steps_done = trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps
-    epochs_done = (
-        trainer.max_epochs is not None
-        and trainer.max_epochs > 0
-        and trainer.current_epoch >= trainer.max_epochs - 1
-        and batch_idx + 1 >= trainer.num_training_batches
-    )
-    return steps_done or epochs_done
-
-
 def rng_states() -> dict[str, Any]:
     """Every global RNG state, as tensors and primitives (loadable with weights_only=True)."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 - the global state is what we save
@@ -158,101 +138,3 @@ class ExactResume(L.Callback):
         if self._pending is not None:
             set_rng_states(self._pending)
             self._pending = None
-
-
-class LastCheckpoint(L.Callback):
-    """Writes `last.ckpt` every `every_n_train_steps` steps, at the end of the last batch, and
-    when SIGTERM arrives; the checkpoint it replaces is kept as `previous.ckpt`.
-
-    Always at the end of a training batch: from there Lightning resumes loop progress exactly,
-    also on an epoch's last batch (a save after `fit` returns, or on validation end, resumes one
-    batch off). Independent of validation, unlike a monitored ModelCheckpoint, which defers its
-    saves until the monitored metric exists.
-
-    SIGTERM (what SLURM sends before preemption or at the time limit): the handler only notes
-    it; at the end of the batch that is running (after the rest of a running validation), the
-    checkpoint is written and `Preempted` is raised, which the entry point turns into a clean
-    exit. Under DDP the ranks agree on it each step (one all-reduce of a flag), so they stop at
-    the same step. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
-    replaced for the duration of training.
-    """
-
-    def __init__(self, path: str | Path, every_n_train_steps: int) -> None:
-        self.path = Path(path)
-        self.previous = self.path.with_name(PREVIOUS_CKPT)
-        self.every = int(every_n_train_steps)
-        self.sigterm = False
-        self.stopped_at: int | None = None
-        self._old_handler: Any = None
-
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if threading.current_thread() is threading.main_thread():
-            self._old_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
-
-    def _on_sigterm(self, signum: int, frame: Any) -> None:
-        self.sigterm = True
-
-    def _restore_handler(self) -> None:
-        if self._old_handler is not None:
-            signal.signal(signal.SIGTERM, self._old_handler)
-            self._old_handler = None
-
-    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self._restore_handler()
-
-    def on_exception(
-        self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
-    ) -> None:
-        self._restore_handler()
-
-    def _stop_requested(self, trainer: L.Trainer) -> bool:
-        if trainer.world_size > 1 and dist.is_available() and dist.is_initialized():
-            flag = torch.tensor([float(self.sigterm)], device=trainer.strategy.root_device)
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            return bool(flag.item())
-        return self.sigterm
-
-    def on_train_batch_end(
-        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
-    ) -> None:
-        step = trainer.global_step
-        periodic = self.every > 0 and step % self.every == 0
-        last = is_last_batch(trainer, batch_idx)
-        stop = self._stop_requested(trainer)
-        if periodic or last or stop:
-            self.save(trainer)
-        if stop and not last:
-            self.stopped_at = step
-            raise Preempted(f"SIGTERM: stopped at step {step} with {self.path} written")
-
-    def save(self, trainer: L.Trainer) -> None:
-        """last.ckpt, keeping the one it replaces as previous.ckpt. At every moment last.ckpt is
-        a whole checkpoint: the old one is linked to previous.ckpt first, then the new one is
-        renamed over last.ckpt."""
-        if trainer.is_global_zero and self.path.is_file():
-            keep_copy(self.path, self.previous)
-        trainer.save_checkpoint(self.path, weights_only=False)
-
-
-class Preempted(SystemExit):
-    """Training stopped on SIGTERM after writing its checkpoint (a clean exit, code 0, like
-    Lightning's own SIGTERM exit)."""
-
-    def __init__(self, message: str) -> None:
-        super().__init__(0)
-        self.message = message
-
-    def __str__(self) -> str:
-        return self.message
-
-
-def keep_copy(src: Path, dst: Path) -> None:
-    """`dst` becomes a whole copy of `src` in one rename (a hard link where the file system has
-    them, else a copy), so a reader finds either the old `dst` or the new one."""
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    tmp.unlink(missing_ok=True)
-    try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)

@@ -1,20 +1,22 @@
 """The LightningModule: RVQVAE + compute_rvq_loss, AdamW with warm-up, and the logging.
 
 The model itself (motion_rvq.model) knows nothing of Lightning; everything about training
-lives here and in motion_rvq.callbacks.
+lives here and in the other modules of motion_rvq.training.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 from typing import Any
 
 import lightning as L
 import torch
 from torch import Tensor
 
-from motion_rvq.losses import compute_rvq_loss
-from motion_rvq.metrics import frames_mask, mpjpe_sums, protocol_lengths
+from motion_rvq.config.schema import LossConfig, ModelConfig, OptimConfig, build, compile_backend
+from motion_rvq.losses import compute_rvq_loss, weighted_loss
+from motion_rvq.metrics import MPJPE, frames_mask, protocol_lengths, update_by_depth
 from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import code_perplexity, code_usage
 
@@ -59,25 +61,6 @@ def warmup_then(
     raise ValueError(f"optim.schedule={schedule!r}: expected one of constant, cosine, step")
 
 
-def compile_backend(value: Any) -> str | None:
-    """The `model.compile` setting -> the torch.compile backend for encoder and decoder, or None.
-
-    false (or null): not compiled; true: torch.compile's default backend, inductor; a string: that
-    backend ("eager" and "aot_eager" trace without generating code: for tests and debugging).
-    """
-    if value is None or value is False:
-        return None
-    if value is True:
-        return "inductor"
-    backends = sorted({*torch.compiler.list_backends(), "eager", "aot_eager"})  # + the debugging ones
-    if isinstance(value, str) and value in backends:
-        return value
-    raise ValueError(
-        f"model.compile={value!r}: expected false, true (torch.compile with inductor) or the name of a "
-        f"torch.compile backend ({', '.join(backends)})"
-    )
-
-
 class RVQVAEModule(L.LightningModule):
     """Trains an `RVQVAE` on batches of the contract: motion (B, N, D), mask (B, N), length (B,).
 
@@ -85,7 +68,8 @@ class RVQVAEModule(L.LightningModule):
     checkpoint's hyperparameters, so checkpoints hold primitives only. `mean`/`std` (D,) are the
     data's normalisation statistics, kept as buffers in every checkpoint. `data` (the resolved
     data config) and `data_name` (its group option) are kept too, so that eval and tokenize read
-    the data a checkpoint was trained on wherever the checkpoint is copied.
+    the data a checkpoint was trained on wherever the checkpoint is copied. `num_examples`: the
+    first validation motions kept for `ValidationMedia` to draw (callbacks.num_render_motions).
 
     `compile` (or `model["compile"]`, the config key `model.compile`): see `compile_backend`.
     Encoder and decoder are compiled in place (`nn.Module.compile`) in `configure_model`, so
@@ -103,29 +87,21 @@ class RVQVAEModule(L.LightningModule):
         fps: float = 20.0,
         mean: Tensor | None = None,
         std: Tensor | None = None,
-        compile: bool | str = False,
+        compile: bool | str = ModelConfig.compile,
         data: dict[str, Any] | None = None,
         data_name: str | None = None,
+        num_examples: int = 4,
     ) -> None:
         super().__init__()
         model = dict(model)  # the saved model config builds an RVQVAE as it is: no `compile` in it
         compile = compile_backend(model.pop("compile", compile))
-        self.save_hyperparameters(ignore=["mean", "std", "compile"])  # the same checkpoint either way
+        # the same checkpoint with compile on or off, and whatever is drawn in TensorBoard
+        self.save_hyperparameters(ignore=["mean", "std", "compile", "num_examples"])
         self.model = RVQVAE(**model)
         self.compile_backend = compile
         dim = feature_dim or self.model.input_dim
-        self.loss_weights = {"global_weight": 1.5, "vel_weight": 2.0, "commit_weight": 0.02, **(loss or {})}
-        self.optim_cfg = {
-            "lr": 2e-4,
-            "betas": (0.9, 0.99),
-            "weight_decay": 0.0,
-            "warmup_steps": 0,
-            "schedule": "constant",
-            "milestones": [],
-            "gamma": 0.1,
-            "min_lr_ratio": 0.0,
-            **(optim or {}),
-        }
+        self.loss_weights = asdict(build(LossConfig, loss or {}))
+        self.optim_cfg = asdict(build(OptimConfig, optim or {}))
         self.register_buffer(
             "mean", torch.zeros(dim) if mean is None else torch.as_tensor(mean).float().clone()
         )
@@ -133,7 +109,9 @@ class RVQVAEModule(L.LightningModule):
         self._val: dict[str, Tensor] = {}
         self.val_histograms: dict[str, Tensor] = {}
         self.val_examples: tuple | None = None  # (motion, recon, lengths, names) of the first val motions
-        self.num_examples = 4
+        self.num_examples = int(num_examples)  # callbacks.num_render_motions: drawn after each validation
+        self.val_mpjpe = MPJPE()
+        self.val_mpjpe_by_depth = torch.nn.ModuleList(MPJPE() for _ in range(self.model.num_quantizers))
         self.last_validated_step: int | None = None
 
     def configure_model(self) -> None:
@@ -149,15 +127,15 @@ class RVQVAEModule(L.LightningModule):
         motion = batch["motion"].transpose(1, 2)  # (B, D, N)
         mask = batch["mask"] if lengths is None else frames_mask(lengths, motion.shape[-1])
         use_mask = None if bool(mask.all()) else mask
-        recon, tokens, commit = self.model(motion, use_mask)
-        recon = recon.float()  # bf16 under autocast: the losses and metrics in float32
+        out = self.model.reconstruct(motion, use_mask)
+        recon = out.recon.float()  # bf16 under autocast: the losses and metrics in float32
         with torch.autocast(device_type=recon.device.type, enabled=False):
-            total, parts = compute_rvq_loss(recon, motion.float(), commit, use_mask, **self.loss_weights)
-        return recon, tokens, total, parts, mask
+            total, parts = compute_rvq_loss(recon, motion.float(), out.commit, use_mask, **self.loss_weights)
+        return recon, out, total, parts, mask
 
     # ------------------------------------------------------------------ training
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
-        _, tokens, total, parts, _ = self._forward(batch)
+        _, out, total, parts, _ = self._forward(batch)
         if not torch.isfinite(total):
             bad = [k for k in LOSS_TERMS if not torch.isfinite(parts[k])]
             raise NonFiniteLossError(
@@ -166,8 +144,8 @@ class RVQVAEModule(L.LightningModule):
                 + " (the last good checkpoint is untouched; lower optim.lr or enable gradient clipping)"
             )
         logs = {f"train/{k}": parts[k] for k in LOSS_TERMS}
-        logs["train/active_quantizers"] = float(len(tokens))
-        stats = self.model.quantizer.last_stats
+        logs["train/active_quantizers"] = float(len(out.tokens))
+        stats = out.stats
         for i, counts in enumerate(stats.counts):
             logs[f"train/perplexity_q{i}"] = code_perplexity(counts)
             logs[f"train/usage_q{i}"] = code_usage(counts)
@@ -207,14 +185,15 @@ class RVQVAEModule(L.LightningModule):
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
         self._val = self._zero_sums()
+        for metric in (self.val_mpjpe, *self.val_mpjpe_by_depth):
+            metric.reset()
 
     def _zero_sums(self) -> dict[str, Tensor]:
         """Every sum that validation accumulates, at zero (float64). Every rank all-reduces the
         same tensors in the same order, also a rank that saw no batch."""
         zero = torch.zeros((), dtype=torch.float64, device=self.device)
-        depths = range(1, self.model.num_quantizers + 1)
-        keys = [f"{k}_sum" for k in VAL_TERMS] + ["frames", "pairs", "steps", "mpjpe_sum", "mpjpe_frames"]
-        sums = {k: zero for k in [*keys, *(f"mpjpe_sum_depth{k}" for k in depths)]}
+        keys = [f"{k}_sum" for k in VAL_TERMS] + ["frames", "pairs", "steps"]
+        sums = dict.fromkeys(keys, zero)
         codes = torch.zeros(self.model.quantizer.num_embeddings, dtype=torch.float64, device=self.device)
         sums |= {f"counts_q{i}": codes for i in range(self.model.num_quantizers)}
         return sums
@@ -235,7 +214,7 @@ class RVQVAEModule(L.LightningModule):
         return {k: part.view_as(v) for (k, v), part in zip(sums.items(), parts, strict=True)}
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
-        lengths = protocol_lengths(batch["length"], 4)
+        lengths = protocol_lengths(batch["length"])
         keep = lengths > 0
         if not bool(keep.any()):
             return
@@ -248,7 +227,7 @@ class RVQVAEModule(L.LightningModule):
             for k, v in batch.items()
         }
         lengths = lengths[keep]
-        recon, _, _, parts, mask = self._forward(batch, lengths)
+        recon, out, _, parts, mask = self._forward(batch, lengths)
         counts = {
             "frames": mask.sum(),
             "pairs": (mask[:, 1:] & mask[:, :-1]).sum(),
@@ -267,36 +246,26 @@ class RVQVAEModule(L.LightningModule):
                 lengths[:k].tolist(),
                 list(batch["name"][:k]),
             )
-        err, count = mpjpe_sums(recon.transpose(1, 2), motion, lengths, self.mean, self.std)
-        self._accumulate("mpjpe_sum", err)
-        self._accumulate("mpjpe_frames", count)
-        for i, counts in enumerate(self.model.quantizer.last_stats.counts):
+        self.val_mpjpe.update(recon.transpose(1, 2), motion, lengths, self.mean, self.std)
+        for i, counts in enumerate(out.stats.counts):
             self._accumulate(f"counts_q{i}", counts)
-        # rate-distortion: decode with the first k layers
-        motion_t = motion.transpose(1, 2)
         use_mask = None if bool(mask.all()) else mask
-        tokens = self.model.encode_to_tokens(motion_t, use_mask)
-        for k in range(1, self.model.num_quantizers + 1):
-            rec_k = self.model.decode_from_tokens(tokens[:k])[..., : motion_t.shape[-1]].float()
-            err_k, _ = mpjpe_sums(rec_k.transpose(1, 2), motion, lengths, self.mean, self.std)
-            self._accumulate(f"mpjpe_sum_depth{k}", err_k)
+        update_by_depth(
+            list(self.val_mpjpe_by_depth), self.model, motion, use_mask, lengths, self.mean, self.std
+        )
 
     def on_validation_epoch_end(self) -> None:
         totals = self._global_sums()
         if not bool(totals["frames"] > 0):  # the same decision on every rank: the totals are global
             return
         logs = {f"val/{k}": totals[f"{k}_sum"] / totals[over].clamp_min(1) for k, over in VAL_TERMS.items()}
-        w = self.loss_weights
-        logs["val/loss"] = (
-            logs["val/rec"]
-            + w["global_weight"] * logs["val/global"]
-            + w["vel_weight"] * logs["val/vel"]
-            + w["commit_weight"] * logs["val/commit"]
-        )  # the training objective on the whole validation set at once
-        mpjpe_frames = totals["mpjpe_frames"].clamp_min(1)
-        logs["val/mpjpe_mm"] = 1000 * totals["mpjpe_sum"] / mpjpe_frames
-        for k in range(1, self.model.num_quantizers + 1):
-            logs[f"val/mpjpe_mm_depth{k}"] = 1000 * totals[f"mpjpe_sum_depth{k}"] / mpjpe_frames
+        terms = (logs["val/rec"], logs["val/global"], logs["val/vel"], logs["val/commit"])
+        logs["val/loss"] = weighted_loss(
+            *terms, **self.loss_weights
+        )  # the objective on the whole set at once
+        logs["val/mpjpe_mm"] = self.val_mpjpe.compute()
+        for k, metric in enumerate(self.val_mpjpe_by_depth, start=1):
+            logs[f"val/mpjpe_mm_depth{k}"] = metric.compute()
         histograms = {}
         for i in range(self.model.num_quantizers):
             counts = totals[f"counts_q{i}"]

@@ -1,9 +1,10 @@
-"""TensorBoard with an HPARAMS entry per run, and the progress bar."""
+"""TensorBoard with an HPARAMS entry per run, the progress bar, and a quiet console."""
 
 from __future__ import annotations
 
 import logging
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -305,3 +306,49 @@ def make_progress_bar(kind: str):
     if kind == "rich":
         return StepProgressBar()
     raise ValueError(f"callbacks.progress_bar={kind!r}: expected rich, tqdm or none")
+
+
+class _DropTips(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        # "`Trainer.fit` stopped: `max_steps=10` reached.": the closing lines say where it stopped
+        return "Tip:" not in message and not message.startswith("`Trainer.fit` stopped")
+
+
+def quiet_lightning_tips() -> None:
+    """One console handler (Hydra's), and no advertising: Lightning adds a handler of its own and
+    recommends services at start-up (nor its line on why fit stopped, printed under the bar)."""
+    for name in ("lightning", "lightning.pytorch", "lightning.fabric"):
+        log = logging.getLogger(name)
+        for handler in list(log.handlers):
+            if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
+                log.removeHandler(handler)
+        log.propagate = True
+    for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
+        logging.getLogger(name).addFilter(_DropTips())
+    warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")  # inside Lightning
+
+
+def run_logger(cfg: Any, run_dir: Path, resuming: bool, resumed_step: int | None) -> RunLogger:
+    """The run's TensorBoard logger. A sweep job's TensorBoard run is named after its swept
+    overrides; a resumed run continues in the TensorBoard run it wrote before, which drops what
+    an interrupted earlier session logged past the resumed step (all of it when the run starts
+    over: killed before its first checkpoint)."""
+    from omegaconf import OmegaConf
+
+    job_overrides, swept = hydra_overrides()
+    tb_root = run_dir / cfg.logger.name
+    version = tensorboard_version(tb_root, run_name(swept), resuming=resuming)
+    purge_step = resumed_step
+    if purge_step is None and any((tb_root / version).glob("events.out.tfevents.*")):
+        purge_step = 0
+    purge = {} if purge_step is None else {"purge_step": purge_step}
+    return RunLogger(
+        save_dir=str(run_dir),
+        name=cfg.logger.name,
+        version=version,
+        default_hp_metric=False,
+        run_config=OmegaConf.to_container(cfg, resolve=True),
+        overrides=[*swept, *(o for o in job_overrides if o not in swept)],
+        **purge,
+    )

@@ -13,11 +13,9 @@ from motion_rvq.render import draw_comparison
 
 class ValidationMedia(L.Callback):
     """Histograms of code usage per layer, and ground truth beside reconstruction for the first
-    `num_motions` validation motions (the same ones every time), at the step the validation
-    scalars and checkpoints carry (optimizer steps done)."""
-
-    def __init__(self, num_motions: int = 4) -> None:
-        self.num_motions = num_motions
+    validation motions that the module keeps (`num_examples`, the config's
+    callbacks.num_render_motions; the same ones every time), at the step the validation scalars
+    and checkpoints carry (optimizer steps done)."""
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking or not trainer.is_global_zero or trainer.logger is None:
@@ -41,9 +39,9 @@ class ValidationMedia(L.Callback):
                 global_step=step,
             )
         examples = getattr(pl_module, "val_examples", None)
-        if self.num_motions > 0 and examples:
+        if examples:
             motion, recon, lengths, names = examples
-            shown = range(min(self.num_motions, len(lengths)))
+            shown = range(len(lengths))
             mean, std = pl_module.mean.cpu(), pl_module.std.cpu()
             gt = [
                 recover_joints(denormalize(motion[i, : lengths[i]].float().cpu(), mean, std)).numpy()

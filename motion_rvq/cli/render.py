@@ -9,7 +9,7 @@ motion-rvq-render --ckpt last.ckpt --data-dir D --name 000001 --out cmp.gif
 motion-rvq-render --features motion.npy --ckpt last.ckpt --out cmp.gif  # same, any features file
 ```
 
-Also `python -m motion_rvq.render_cli ...`. One GIF frame per motion frame.
+Also `python -m motion_rvq.cli.render ...`. One GIF frame per motion frame.
 """
 
 from __future__ import annotations
@@ -204,13 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: 0 when the GIF was written, 2 on a bad input (one line on stderr)."""
     args = build_parser().parse_args(argv)
-    if args.out.suffix.lower() not in (".gif", ".mp4"):
-        print(f"motion-rvq-render: error: --out {args.out}: expected a .gif path", file=sys.stderr)
-        return 2
-    if args.fps is not None and not args.fps > 0:
-        print(f"motion-rvq-render: error: --fps {args.fps}: must be positive", file=sys.stderr)
-        return 2
     try:
+        if args.out.suffix.lower() not in (".gif", ".mp4"):
+            raise RenderInputError(f"--out {args.out}: expected a .gif path")
+        if args.fps is not None and not args.fps > 0:
+            raise RenderInputError(f"--fps {args.fps}: must be positive")
         motions, titles, ckpt_fps = gather_motions(args)
     except RenderInputError as exc:
         print(f"motion-rvq-render: error: {exc}", file=sys.stderr)

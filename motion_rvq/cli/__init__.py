@@ -1,0 +1,1 @@
+"""The commands, one module each (train, eval, tokenize, summarize, render), over `common`."""

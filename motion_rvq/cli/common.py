@@ -1,0 +1,44 @@
+"""What the commands share: the config directory, required keys, one-line failures."""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from pathlib import Path
+from typing import NoReturn
+
+from omegaconf import DictConfig
+
+import motion_rvq.config.schema  # noqa: F401  (registers the structured configs that conf/ extends)
+from motion_rvq.protocol import EvalConfigError
+
+CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+
+
+def require(cfg: DictConfig, key: str, example: str, command: str) -> str:
+    """cfg[key] as a string, or an error saying how to pass it."""
+    value = cfg.get(key)
+    if value is None or str(value).strip() == "":
+        raise EvalConfigError(f"{key} is required: {command} {key}={example} [overrides]")
+    return str(value)
+
+
+def report_failure(command: str, error: BaseException, run_dir: Path, traceback_log: bool = True) -> None:
+    """One line on stderr naming the error; the traceback goes to run_dir/error.log."""
+    log = run_dir / "error.log"
+    where = ""
+    try:
+        if traceback_log:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            log.write_text(traceback.format_exc())
+            where = f" (traceback in {log})"
+    except OSError:
+        pass
+    message = " ".join(str(error).split())
+    print(f"{command} failed: {type(error).__name__}: {message}{where}", file=sys.stderr)
+
+
+def fail(command: str, error: Exception, run_dir: Path) -> NoReturn:
+    """Exit 1 with one line on stderr; the traceback goes to run_dir/error.log."""
+    report_failure(command, error, run_dir)
+    sys.exit(1)

@@ -1,0 +1,105 @@
+"""`motion-rvq-eval ckpt_path=P [overrides]` (and `python -m motion_rvq.eval`): conf/eval.yaml.
+
+Evaluates a checkpoint on a split (default test) by the published tokenizer protocol
+(`motion_rvq.protocol`: crops, repeats and what their interval means), with the checkpoint's
+model and normalisation statistics.
+
+The data. `motion-rvq-eval ckpt_path=P` evaluates on the data P was trained on (saved in the
+checkpoint; for an older checkpoint the `data` of its run's config.yaml, beside the checkpoint or
+one level up), with any `data.key=value` of the command line on top; `data=NAME` on the command
+line chooses other data. Without either it falls back to data=demo and says so. eval.json and
+the summary line name the data and split.
+
+Writes `eval.json` (atomically) in the run dir and prints one summary line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from motion_rvq.atomic import save_json_atomic
+from motion_rvq.cli.common import CONFIG_DIR, fail, require
+from motion_rvq.config.checks import checked_hydra_main
+from motion_rvq.inference import load_tokenizer, resolve_device
+from motion_rvq.protocol import EvalConfigError, evaluate_motions, read_eval_split
+from motion_rvq.runs.data import choose_data, describe_data, make_datamodule
+from motion_rvq.training.logging import quiet_lightning_tips
+
+
+def run_eval(
+    cfg: DictConfig,
+    run_dir: str | Path,
+    overrides: Sequence[str] | None = None,
+    data_choice: str | None = None,
+) -> dict[str, Any]:
+    """Evaluate as `cfg` says; writes and returns eval.json's contents.
+
+    `overrides`: the command line's; without `data=` among them the checkpoint's own training
+    data is evaluated (`choose_data`). None: `cfg.data` as composed.
+    """
+    ckpt_path = require(cfg, "ckpt_path", "PATH/TO/last.ckpt", "motion-rvq-eval")
+    tokenizer = load_tokenizer(ckpt_path, map_location=resolve_device(str(cfg.get("device", "auto"))))
+    cfg, data = choose_data(cfg, tokenizer, overrides, data_choice)
+    dm = make_datamodule(cfg)
+    split = read_eval_split(dm, str(cfg.split))
+    if dm.feature_dim != tokenizer.feature_dim:
+        raise EvalConfigError(
+            f"data {dm.data_dir} has {dm.feature_dim} features per frame, but the checkpoint {ckpt_path} was "
+            f"trained on {tokenizer.feature_dim}: evaluate it on matching data (data=...)"
+        )
+    result = evaluate_motions(
+        tokenizer,
+        split.motions,
+        max_length=int(dm.max_length),
+        batch_size=int(cfg.batch_size),
+        repeats=int(cfg.repeats),
+        crop=str(cfg.crop),
+        seed=int(cfg.seed),
+    )
+    result.update(
+        split=str(cfg.split),
+        split_file=split.split,
+        data=data.name,
+        data_source=data.source,
+        data_dir=str(dm.data_dir),
+        ckpt_path=str(ckpt_path),
+        normalization="checkpoint",
+    )
+    save_json_atomic(Path(run_dir) / "eval.json", result)
+    return result
+
+
+def _summary(result: dict[str, Any], run_dir: Path) -> str:
+    return (
+        f"motion-rvq-eval: {describe_data(result['data'], result['data_dir'], result['data_source'], result['split'])}: "
+        f"{result['num_motions']} motions, {result['num_frames']} "
+        f"frames: MPJPE {result['mpjpe_mm']:.2f} mm (+/- {result['mpjpe_mm_ci95']:.2f}, {result['repeats']} "
+        f"repeats, crop={result['crop']}), by depth "
+        + " ".join(f"{v:.1f}" for v in result["mpjpe_mm_by_depth"])
+        + f", {result['bits_per_second']:.0f} bit/s -> {run_dir / 'eval.json'}"
+    )
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="eval")
+def main(cfg: DictConfig) -> float | None:
+    from hydra.core.hydra_config import HydraConfig
+
+    quiet_lightning_tips()
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    try:
+        result = run_eval(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.runtime.choices.get("data"))
+    except Exception as e:
+        fail("motion-rvq-eval", e, run_dir)
+    print(_summary(result, run_dir))
+    return result["mpjpe_mm"]
+
+
+def cli() -> None:
+    """`motion-rvq-eval`: the command line's keys checked (one line per mistake), then the Hydra app."""
+    checked_hydra_main("motion-rvq-eval", CONFIG_DIR, "eval", main)

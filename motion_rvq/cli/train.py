@@ -1,0 +1,120 @@
+"""`motion-rvq-train` (and `python -m motion_rvq.train`): the Hydra app on conf/train.yaml.
+
+Compose, check, train (`motion_rvq.training.fit.run_training`, which tests call in-process on a
+composed config), write results, print where they are. A run directory met again (`resume=`, a
+sweep rerun) is `motion_rvq.runs.resume`'s; the ranks a DDP launcher starts, `motion_rvq.runs.ddp`'s.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from motion_rvq.cli.common import CONFIG_DIR, report_failure
+from motion_rvq.config.checks import checked_hydra_main, validate_config
+from motion_rvq.config.schema import ConfigError
+from motion_rvq.runs.ddp import child_job, launched_as_rank_zero
+from motion_rvq.runs.resume import RunDirConflict, resume_config, save_run_config, sweep_job_state
+from motion_rvq.training.callbacks import write_metrics
+from motion_rvq.training.checkpoints import CHECKPOINT_DIR
+from motion_rvq.training.fit import METRICS_FILE, TRAIN_SPLIT_KEY, add_final_figures, run_training
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.1f} min"
+
+
+def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
+    """The closing lines: where everything is, and what the two figures measure."""
+
+    def figure(key: str) -> str:
+        value = result.get(key)
+        return f"{value:7.2f}" if isinstance(value, float) else "    n/a"
+
+    lines = [
+        f"motion-rvq-train finished in {_duration(took)} at step {result['step']}",
+        f"  val/mpjpe_mm: {figure('val/mpjpe_mm')} mm  held out: the val split's motions, never trained on",
+    ]
+    if TRAIN_SPLIT_KEY in result:
+        lines.append(
+            f"  train split:  {figure(TRAIN_SPLIT_KEY)} mm  the same measure on the motions it trained on"
+        )
+    lines += [
+        f"  checkpoints:  {run_dir / CHECKPOINT_DIR}",
+        f"  tensorboard:  tensorboard --logdir {run_dir / 'tensorboard'}",
+        f"  metrics:      {run_dir / METRICS_FILE}",
+    ]
+    return "\n".join(lines)
+
+
+@hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    overrides = list(hydra_cfg.overrides.task)
+    in_sweep = hydra_cfg.mode == RunMode.MULTIRUN
+    start = time.perf_counter()
+    try:
+        if cfg.get("resume"):
+            run_dir = Path(cfg.resume)
+            cfg = resume_config(cfg, run_dir, overrides)
+        elif in_sweep:
+            state = sweep_job_state(cfg, run_dir, overrides)
+            if state == "completed":
+                print(f"motion-rvq-train: {run_dir} is already completed; skipped")
+                return None
+            if state == "unfinished":
+                cfg.resume = str(run_dir)
+                print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
+        validate_config(cfg)
+        if launched_as_rank_zero():
+            save_run_config(cfg, run_dir)
+        result = add_final_figures(cfg, run_dir, run_training(cfg, run_dir))
+    except RunDirConflict as e:  # stop the whole sweep: every job would meet another run's files
+        print(f"motion-rvq-train failed: {e}", file=sys.stderr)
+        sys.exit(1)
+    except Exception as e:
+        if not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError):
+            write_metrics(run_dir / METRICS_FILE, "failed", 0, {}, error=f"{type(e).__name__}: {e}")
+        report_failure("motion-rvq-train", e, run_dir, traceback_log=not isinstance(e, ConfigError))
+        if in_sweep:
+            return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
+        sys.exit(1)
+    if result["status"] == "interrupted":
+        print(
+            f"motion-rvq-train stopped by SIGTERM at step {result['step']}; checkpoint written; "
+            f"continue with: motion-rvq-train resume={run_dir}",
+            file=sys.stderr,
+        )
+        return None
+    print(_summary(result, run_dir, time.perf_counter() - start))
+    value = result.get("val/mpjpe_mm")
+    return value if isinstance(value, float) else None
+
+
+def cli() -> None:
+    """`motion-rvq-train`: a rank started by a DDP launcher trains its job (the launching rank's
+    exact config and run dir, whatever the command line says); otherwise the command line's keys
+    are checked (one line per mistake) and Hydra runs `main`."""
+    job = child_job()
+    if job is None:
+        checked_hydra_main("motion-rvq-train", CONFIG_DIR, "train", main)
+        return
+    try:
+        run_training(*job)
+    except Exception as e:
+        rank = os.environ.get("LOCAL_RANK", "?")
+        print(
+            f"motion-rvq-train (rank {rank}) failed: {type(e).__name__}: {' '.join(str(e).split())}",
+            file=sys.stderr,
+        )
+        sys.exit(1)

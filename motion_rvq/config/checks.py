@@ -1,0 +1,204 @@
+"""Checks of a training config before anything is built: one line naming the key, the value given
+and what is allowed, e.g. `model.num_quantizers=0: expected an integer >= 1`. `check_overrides`
+runs before Hydra composes; `validate_config` on the composed config (the schemas' checks, and
+those of the model, the trainer and the datamodule, by their real constructors).
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import sys
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, get_args
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from motion_rvq.config import schema
+from motion_rvq.config.schema import ConfigError
+
+
+def _section(cfg: DictConfig, key: str) -> dict[str, Any]:
+    node = cfg.get(key)
+    if node is not None and not isinstance(node, DictConfig):
+        schema.fail(key, node, "expected a config group (a mapping)")
+    return {} if node is None else OmegaConf.to_container(node, resolve=True)  # type: ignore[return-value]
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """ConfigError (one line: key, value, what is allowed) for the first problem of `cfg`."""
+    top = [f.name for f in fields(schema.TrainConfig)]
+    for key in cfg:
+        if key not in top:
+            schema.fail(str(key), cfg.get(key), f"unknown top-level key; the config has: {', '.join(top)}")
+    schema.TrainConfig(**{key: cfg.get(key) for key in top})
+    data, model = _section(cfg, "data"), _section(cfg, "model")
+    schema.build(schema.ModelConfig, model)
+    dim = data.get("feature_dim")
+    for key in ("input_dim", "output_dim"):
+        if dim is not None and key in model and model[key] != dim:
+            schema.fail(
+                f"model.{key}", model[key], f"expected data.feature_dim ({dim}), the features' dimension"
+            )
+    schema.build(schema.LossConfig, _section(cfg, "loss"))
+    schema.build(schema.OptimConfig, _section(cfg, "optim"))
+    _check_trainer(_section(cfg, "trainer"))
+    schema.build(schema.CallbacksConfig, _section(cfg, "callbacks"))
+    _check_data(data, cfg)
+
+
+def _check_trainer(trainer: dict[str, Any]) -> None:
+    import lightning as L
+    from lightning.fabric.connector import _PRECISION_INPUT  # the precisions Lightning accepts
+
+    skip = ("self", "logger", "callbacks", "plugins")
+    schema.known("trainer", trainer, [p for p in inspect.signature(L.Trainer).parameters if p not in skip])
+    steps, epochs = trainer.get("max_steps", -1), trainer.get("max_epochs")
+    schema.at_least(-1)("trainer.max_steps", steps)
+    schema.at_least(-1, optional=True)("trainer.max_epochs", epochs)
+    if steps == -1 and epochs in (None, -1):
+        schema.fail("trainer.max_steps", steps, "expected a step count (or set trainer.max_epochs)")
+    precisions = [value for literal in get_args(_PRECISION_INPUT) for value in get_args(literal)]
+    interval = "expected training batches (an integer >= 1) or an epoch fraction in (0, 1]"
+    checks = {  # for the keys given, in this order
+        "val_check_interval": schema.that(lambda v: (schema.integer(v) and v >= 1) or (isinstance(v, float) and 0 < v <= 1), interval, True),
+        "check_val_every_n_epoch": schema.at_least(1, optional=True),
+        **dict.fromkeys(("log_every_n_steps", "num_nodes", "accumulate_grad_batches"), schema.at_least(1)),
+        "precision": schema.that(lambda p: p in precisions, "expected 32-true, bf16-mixed, 16-mixed (or another Lightning precision)"),
+        "gradient_clip_val": schema.within(0.0, optional=True),
+        "devices": schema.that(lambda d: d == "auto" or (schema.integer(d) and d >= -1 and d != 0) or isinstance(d, (str, list)),
+                               "expected 'auto', a count >= 1, -1 (all) or a list of device ids"),
+    }  # fmt: skip
+    for key, check in checks.items():
+        if key in trainer:
+            check(f"trainer.{key}", trainer[key])
+
+
+def check_data(cfg: DictConfig) -> None:
+    """ConfigError (one line) for the first problem of `cfg.data` alone: its keys, its values
+    (the datamodule's own checks) and its data_dir; for the commands that only read data."""
+    _check_data(_section(cfg, "data"), cfg)
+
+
+def _check_data(data: dict[str, Any], cfg: DictConfig) -> None:
+    from hydra.utils import get_class
+
+    target = data.get("_target_")
+    if not isinstance(target, str):
+        schema.fail(
+            "data._target_",
+            target,
+            "expected a LightningDataModule class path, e.g. datamodules.MotionDataModule",
+        )
+    try:
+        cls = get_class(target)
+    except Exception:  # Hydra wraps import errors in several types
+        schema.fail("data._target_", target, "expected an importable LightningDataModule class")
+    params = inspect.signature(cls).parameters
+    kwargs = {k: v for k, v in data.items() if not k.startswith("_")}
+    if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        schema.known("data", kwargs, [p for p in params if p != "self"])
+    try:
+        cls(**kwargs)  # its own checks; reads nothing
+    except (ValueError, TypeError) as e:
+        raise ConfigError(str(e) if str(e).startswith("data.") else f"data.{e}") from None
+    if "data_dir" in data:
+        _check_data_dir(data, cfg)
+
+
+def _check_data_dir(data: dict[str, Any], cfg: DictConfig) -> None:
+    """An existing directory; a built dataset (demo, synthetic) may create it inside the cache
+    (paths.data_dir) or in an existing parent directory."""
+    data_dir = Path(str(data["data_dir"])).expanduser()
+    if data_dir.is_dir():
+        return
+    if data_dir.exists():
+        schema.fail("data.data_dir", str(data_dir), "expected a directory, found a file")
+    if data.get("builder"):
+        cache = OmegaConf.select(cfg, "paths.data_dir", default=None)
+        where = Path(os.path.abspath(data_dir))  # '..' resolved: a path cannot climb out of the cache
+        cache = None if cache is None else Path(os.path.abspath(Path(str(cache)).expanduser()))
+        if (cache is not None and cache in where.parents) or where.parent.is_dir():
+            return
+        schema.fail(
+            "data.data_dir",
+            str(data_dir),
+            f"no such directory, nor its parent: data={data['builder']} builds its files into data_dir, "
+            "which must be inside paths.data_dir or an existing directory",
+        )
+    schema.fail(
+        "data.data_dir",
+        str(data_dir),
+        "no such directory: expected a dataset directory with new_joint_vecs/<name>.npy and train.txt, "
+        "val.txt, test.txt (set data.data_dir, or MOTION_RVQ_DATA_DIR for the cache root)",
+    )
+
+
+def check_overrides(config_dir: str, config_name: str, argv: list[str]) -> str | None:
+    """The one-line problem with the command line's overrides, or None when Hydra may compose: a
+    `key=value` whose key is not in the config, a `group=option` not in the group (sweeps `a,b`
+    too). Flags other than -m are left to Hydra."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    if any(a.startswith("-") and a not in ("-m", "--multirun") for a in argv):
+        return None
+    texts = [a for a in argv if not a.startswith("-")]
+    try:
+        overrides = OverridesParser.create().parse_overrides(texts)
+    except HydraException as e:
+        return " ".join(str(e).split())
+    root = Path(config_dir)
+    groups, plain = [], []
+    for text, override in zip(texts, overrides, strict=True):
+        key = override.key_or_group
+        if key.startswith("hydra") or override.package is not None:
+            continue
+        is_group = (root / key).is_dir()
+        if is_group and not override.is_delete():
+            options = sorted(p.stem for p in (root / key).glob("*.yaml"))
+            values = override.sweep_string_iterator() if override.is_sweep_override() else [override.value()]
+            for value in values:
+                if value is not None and str(value) not in options and str(value) != "null":
+                    return f"{text}: {key}={value} is not an option of the {key} group; options: {', '.join(options)}"
+            first = next(iter(override.sweep_string_iterator())) if override.is_sweep_override() else None
+            groups.append(f"{key}={first}" if first is not None else text)
+        elif not is_group and not override.is_add() and not override.is_force_add():
+            plain.append((text, key))
+    if not plain:
+        return None
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=config_dir, version_base="1.3"):
+            cfg = compose(config_name=config_name, overrides=groups)
+    except Exception:  # let Hydra itself report a composition it cannot do
+        return None
+    finally:
+        GlobalHydra.instance().clear()
+    for text, key in plain:
+        if OmegaConf.select(cfg, key, default=_MISSING, throw_on_missing=False) is _MISSING:
+            parent, _, leaf = key.rpartition(".")
+            node = OmegaConf.select(cfg, parent) if parent else cfg
+            if isinstance(node, DictConfig):
+                where, has = parent or "the config", ", ".join(str(k) for k in node)
+                return f"{text}: unknown key {leaf!r} in {where}; {where} has: {has} (use +{key}=... to add a key)"
+            if isinstance(node, ListConfig):
+                return None
+            return f"{text}: unknown key {key!r} ({parent or 'the config'} has no such entry)"
+    return None
+
+
+_MISSING = object()
+
+
+def checked_hydra_main(command: str, config_dir: str, config_name: str, main: Any) -> None:
+    """Run the Hydra app `main` after `check_overrides`: a bad key or group option on the
+    command line is one line on stderr and exit code 2."""
+    problem = check_overrides(config_dir, config_name, sys.argv[1:])
+    if problem:
+        print(f"{command}: bad override {problem}", file=sys.stderr)
+        sys.exit(2)
+    main()

@@ -1,0 +1,1 @@
+"""Training glue: the LightningModule, one run (`fit`), its callbacks, checkpoints, logging and media."""

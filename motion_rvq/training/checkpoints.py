@@ -1,0 +1,384 @@
+"""Everything about a run's checkpoints, in one place.
+
+- Files: every checkpoint is written beside its final name and renamed into place
+  (`AtomicCheckpointIO`), and read with `weights_only=True` with an error naming the file
+  (`load_checkpoint`).
+- Which: `last.ckpt` every N steps, at the end and on SIGTERM, the one it replaces kept as
+  `previous.ckpt` (`LastCheckpoint`); `best-stepNNNNNN.ckpt` by the monitored metric after each
+  validation (`best_checkpoint`).
+- Resume: which checkpoint `resume=<run dir>` continues from, and the fallback to the newest
+  good one (`resume_checkpoint`); a checkpoint of another configuration is refused, naming the
+  keys that differ (`check_compatible`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import threading
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+import torch.distributed as dist
+from lightning.fabric.utilities.types import _PATH
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+from motion_rvq.atomic import atomic_write
+
+CHECKPOINT_DIR = "checkpoints"
+LAST_CKPT = "last.ckpt"
+PREVIOUS_CKPT = "previous.ckpt"
+BEST_CKPT = "best-step{step:06d}"  # ModelCheckpoint's filename pattern (no suffix)
+
+
+def last_checkpoint(run_dir: str | os.PathLike) -> Path:
+    """RUN_DIR/checkpoints/last.ckpt."""
+    return Path(run_dir) / CHECKPOINT_DIR / LAST_CKPT
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used: unreadable, partial, or from another configuration."""
+
+
+def load_checkpoint(
+    path: str | os.PathLike, map_location: Any = "cpu", *, lightning: bool = True
+) -> dict[str, Any]:
+    """`torch.load(path, weights_only=True)`, with an error naming the file when it fails.
+
+    lightning: also require a Lightning checkpoint (a dict with a 'state_dict').
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(
+            f"checkpoint {path} does not exist (expected a .ckpt file written by motion-rvq-train)"
+        )
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if "weights_only" in str(e) or "Unsupported global" in str(e):
+            reason = (
+                "it needs pickle to load (arbitrary objects, not only tensors and primitives); "
+                "motion-rvq never loads pickled checkpoints"
+            )
+        raise CheckpointError(
+            f"checkpoint {path} cannot be read: {reason} (truncated, corrupted or not a "
+            "motion-rvq checkpoint)"
+        ) from None
+    if lightning and (not isinstance(checkpoint, dict) or "state_dict" not in checkpoint):
+        raise CheckpointError(f"checkpoint {path} has no 'state_dict': not a Lightning checkpoint")
+    return checkpoint
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Writes each checkpoint beside its final name and renames it into place, after fsync.
+
+    A file under a final checkpoint name is therefore always a whole checkpoint, also when the
+    process is killed mid-write. Loads use `weights_only=True` and name the file on failure.
+    """
+
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None
+    ) -> None:
+        atomic_write(path, lambda f: torch.save(checkpoint, f))
+
+    def load_checkpoint(
+        self, path: _PATH, map_location: Any = None, weights_only: bool | None = None
+    ) -> dict[str, Any]:
+        # Lightning also loads its own files through here (e.g. ddp_spawn's weights hand-over)
+        return load_checkpoint(
+            path, map_location=map_location if map_location is not None else "cpu", lightning=False
+        )
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for key, value in d.items():
+        out.update(_flatten(value, f"{prefix}{key}."))
+    return {k.rstrip("."): v for k, v in out.items()}
+
+
+def incompatibilities(checkpoint: dict[str, Any], module: torch.nn.Module, limit: int = 8) -> list[str]:
+    """Why `checkpoint` cannot continue training `module`: the model config keys that differ
+    (from the checkpoint's hyper_parameters), then the state_dict keys that are missing,
+    unexpected or of another shape. Empty when it fits."""
+    problems = []
+    saved_hp = checkpoint.get("hyper_parameters") or {}
+    current_hp = dict(getattr(module, "hparams", {}) or {})
+    if isinstance(saved_hp.get("model"), dict) and isinstance(current_hp.get("model"), dict):
+        old, new = _flatten(saved_hp["model"]), _flatten(current_hp["model"])
+        for key in sorted(set(old) | set(new)):
+            if old.get(key) != new.get(key):
+                problems.append(f"model.{key}: checkpoint {old.get(key)!r}, config {new.get(key)!r}")
+    saved = checkpoint.get("state_dict") or {}
+    current = module.state_dict()
+    shapes = [
+        f"{k}: checkpoint {tuple(saved[k].shape)}, model {tuple(current[k].shape)}"
+        for k in current
+        if k in saved and isinstance(saved[k], torch.Tensor) and saved[k].shape != current[k].shape
+    ]
+    missing = [k for k in current if k not in saved]
+    unexpected = [k for k in saved if k not in current]
+    for label, keys in (("shape", shapes), ("missing", missing), ("unexpected", unexpected)):
+        if keys:
+            more = f" (+{len(keys) - limit} more)" if len(keys) > limit else ""
+            problems.append(f"{label} state_dict keys: " + "; ".join(keys[:limit]) + more)
+    return problems
+
+
+def check_compatible(path: str | os.PathLike, checkpoint: dict[str, Any], module: torch.nn.Module) -> None:
+    """CheckpointError naming the file and every mismatching key, if `checkpoint` (loaded from
+    `path`) was written for another configuration than `module`'s."""
+    problems = incompatibilities(checkpoint, module)
+    if problems:
+        raise CheckpointError(
+            f"checkpoint {path} was written for another configuration: " + "; ".join(problems)
+        )
+
+
+def checkpoint_step(checkpoint: dict[str, Any]) -> int:
+    return int(checkpoint.get("global_step", 0) or 0)
+
+
+def resume_candidates(checkpoint_dir: str | os.PathLike) -> list[Path]:
+    """A run's checkpoints in the order resume tries them: last.ckpt, previous.ckpt, then the
+    others (the best ones), newest file first."""
+    directory = Path(checkpoint_dir)
+    first = [directory / LAST_CKPT, directory / PREVIOUS_CKPT]
+    others = sorted(
+        (p for p in directory.glob("*.ckpt") if p not in first),
+        key=lambda p: p.stat().st_mtime,
+        reverse=True,
+    )
+    return [p for p in first if p.is_file()] + others
+
+
+def choose_resume_checkpoint(
+    checkpoint_dir: str | os.PathLike, module: torch.nn.Module | None = None, fallback: bool = False
+) -> tuple[Path | None, list[str]]:
+    """The checkpoint to resume a run from, and what was wrong with those passed over.
+
+    Without `fallback` that is last.ckpt, which must be whole and fit `module` (CheckpointError
+    otherwise, saying how to fall back). With `fallback`, the newest (by step) readable and
+    fitting one of `resume_candidates`. (None, []) when the run has written no checkpoint yet.
+    """
+    path, _, rejected = pick_resume_checkpoint(checkpoint_dir, module, fallback)
+    return path, rejected
+
+
+def pick_resume_checkpoint(
+    checkpoint_dir: str | os.PathLike, module: torch.nn.Module | None = None, fallback: bool = False
+) -> tuple[Path | None, int | None, list[str]]:
+    """`choose_resume_checkpoint`, with the chosen checkpoint's step (each file is read once)."""
+    candidates = resume_candidates(checkpoint_dir)
+    if not candidates:
+        return None, None, []
+    if not fallback:
+        path = Path(checkpoint_dir) / LAST_CKPT
+        try:
+            return path, _usable_step(path, module), []
+        except CheckpointError as e:
+            raise CheckpointError(
+                f"{e}; resume_fallback=true resumes from the newest good checkpoint of the run instead "
+                f"({', '.join(p.name for p in candidates if p != path) or 'there is none'})"
+            ) from None
+    good: list[tuple[int, Path]] = []
+    rejected: list[str] = []
+    for path in candidates:
+        try:
+            good.append((_usable_step(path, module), path))
+        except CheckpointError as e:
+            rejected.append(str(e))
+    if not good:
+        raise CheckpointError(f"no usable checkpoint in {checkpoint_dir}: " + " | ".join(rejected))
+    step, path = max(good, key=lambda item: item[0])  # the first listed among equal steps
+    return path, step, rejected
+
+
+def _usable_step(path: Path, module: torch.nn.Module | None) -> int:
+    """The step of the checkpoint at `path`; CheckpointError if it is unreadable or does not
+    fit `module`."""
+    checkpoint = load_checkpoint(path)
+    if module is not None:
+        check_compatible(path, checkpoint, module)
+    return checkpoint_step(checkpoint)
+
+
+def resume_checkpoint(
+    run_dir: Path, module: Any, fallback: bool, rank_zero: bool = True
+) -> tuple[str | None, int | None]:
+    """The checkpoint that `resume=run_dir` continues from and its step (see
+    `choose_resume_checkpoint`); (None, None), with a warning, when the run was stopped before
+    its first checkpoint. A last.ckpt
+    passed over by the fallback is renamed to last.ckpt.bad, so that it never becomes the
+    previous.ckpt of a later save."""
+    log = logging.getLogger(__name__)
+    directory = run_dir / CHECKPOINT_DIR
+    path, step, rejected = pick_resume_checkpoint(directory, module, fallback=fallback)
+    if path is None:
+        log.warning(
+            "resume: %s holds no checkpoint yet (stopped before the first one); training from step 0",
+            directory,
+        )
+        return None, None
+    for problem in rejected:
+        log.warning("resume_fallback: passed over %s", problem)
+    last = directory / LAST_CKPT
+    if path != last and last.is_file() and rank_zero:
+        os.replace(last, last.with_name(f"{LAST_CKPT}.bad"))
+    if rejected:
+        log.warning("resume_fallback: resuming from %s", path)
+    return str(path), step
+
+
+def remove_partial_writes(directory: Path) -> None:
+    """Delete the temporary files of checkpoint writes that a kill interrupted (never a file
+    under a final name: those are whole)."""
+    for path in directory.glob(".*.tmp") if directory.is_dir() else []:
+        path.unlink(missing_ok=True)
+
+
+def saved_step(path: Path) -> int:
+    """The step of a saved checkpoint (0 if there is none): after a spawn-launched fit
+    (ddp_spawn) the main process's trainer has the trained weights back but not the loop's
+    progress."""
+    return checkpoint_step(load_checkpoint(path)) if path.is_file() else 0
+
+
+def best_checkpoint(run_dir: Path, monitor: str) -> L.pytorch.callbacks.ModelCheckpoint:
+    """The best checkpoint by `monitor` (lower is better), chosen after each validation."""
+    return L.pytorch.callbacks.ModelCheckpoint(
+        dirpath=str(run_dir / CHECKPOINT_DIR),
+        filename=BEST_CKPT,
+        auto_insert_metric_name=False,
+        monitor=monitor,
+        mode="min",
+        save_top_k=1,
+        save_last=False,  # last.ckpt is LastCheckpoint's
+        every_n_train_steps=None,  # defaults: the best is chosen after each validation
+        save_on_train_epoch_end=False,
+    )
+
+
+def save_best_if_none(trainer: L.Trainer, best: L.pytorch.callbacks.ModelCheckpoint, run_dir: Path) -> None:
+    """A run validated only after `fit` (ModelCheckpoint saw no validation) still has its best."""
+    if not best.best_model_path and trainer.global_step:
+        name = BEST_CKPT.format(step=trainer.global_step)
+        trainer.save_checkpoint(run_dir / CHECKPOINT_DIR / f"{name}.ckpt")
+
+
+def is_last_batch(trainer: L.Trainer, batch_idx: int) -> bool:
+    """True at the end of the run's last training batch (`max_steps` reached, or the last batch
+    of the last epoch)."""
+    steps_done = trainer.max_steps > 0 and trainer.global_step >= trainer.max_steps
+    epochs_done = (
+        trainer.max_epochs is not None
+        and trainer.max_epochs > 0
+        and trainer.current_epoch >= trainer.max_epochs - 1
+        and batch_idx + 1 >= trainer.num_training_batches
+    )
+    return steps_done or epochs_done
+
+
+class LastCheckpoint(L.Callback):
+    """Writes `last.ckpt` every `every_n_train_steps` steps, at the end of the last batch, and
+    when SIGTERM arrives; the checkpoint it replaces is kept as `previous.ckpt`.
+
+    Always at the end of a training batch: from there Lightning resumes loop progress exactly,
+    also on an epoch's last batch (a save after `fit` returns, or on validation end, resumes one
+    batch off). Independent of validation, unlike a monitored ModelCheckpoint, which defers its
+    saves until the monitored metric exists.
+
+    SIGTERM (what SLURM sends before preemption or at the time limit): the handler only notes
+    it; at the end of the batch that is running (after the rest of a running validation), the
+    checkpoint is written and `Preempted` is raised, which the entry point turns into a clean
+    exit. Under DDP the ranks agree on it each step (one all-reduce of a flag), so they stop at
+    the same step. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
+    replaced for the duration of training.
+    """
+
+    def __init__(self, path: str | Path, every_n_train_steps: int) -> None:
+        self.path = Path(path)
+        self.previous = self.path.with_name(PREVIOUS_CKPT)
+        self.every = int(every_n_train_steps)
+        self.sigterm = False
+        self.stopped_at: int | None = None
+        self._old_handler: Any = None
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._old_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
+
+    def _on_sigterm(self, signum: int, frame: Any) -> None:
+        self.sigterm = True
+
+    def _restore_handler(self) -> None:
+        if self._old_handler is not None:
+            signal.signal(signal.SIGTERM, self._old_handler)
+            self._old_handler = None
+
+    def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._restore_handler()
+
+    def on_exception(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, exception: BaseException
+    ) -> None:
+        self._restore_handler()
+
+    def _stop_requested(self, trainer: L.Trainer) -> bool:
+        if trainer.world_size > 1 and dist.is_available() and dist.is_initialized():
+            flag = torch.tensor([float(self.sigterm)], device=trainer.strategy.root_device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            return bool(flag.item())
+        return self.sigterm
+
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        step = trainer.global_step
+        periodic = self.every > 0 and step % self.every == 0
+        last = is_last_batch(trainer, batch_idx)
+        stop = self._stop_requested(trainer)
+        if periodic or last or stop:
+            self.save(trainer)
+        if stop and not last:
+            self.stopped_at = step
+            raise Preempted(f"SIGTERM: stopped at step {step} with {self.path} written")
+
+    def save(self, trainer: L.Trainer) -> None:
+        """last.ckpt, keeping the one it replaces as previous.ckpt. At every moment last.ckpt is
+        a whole checkpoint: the old one is linked to previous.ckpt first, then the new one is
+        renamed over last.ckpt."""
+        if trainer.is_global_zero and self.path.is_file():
+            keep_copy(self.path, self.previous)
+        trainer.save_checkpoint(self.path, weights_only=False)
+
+
+class Preempted(SystemExit):
+    """Training stopped on SIGTERM after writing its checkpoint (a clean exit, code 0, like
+    Lightning's own SIGTERM exit)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(0)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def keep_copy(src: Path, dst: Path) -> None:
+    """`dst` becomes a whole copy of `src` in one rename (a hard link where the file system has
+    them, else a copy), so a reader finds either the old `dst` or the new one."""
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)

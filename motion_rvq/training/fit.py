@@ -1,0 +1,178 @@
+"""One training run: build the datamodule, the LightningModule, the callbacks, the logger and the
+Trainer from a composed config, fit, and write the run's results (metrics.json)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from motion_rvq.atomic import save_json_atomic
+from motion_rvq.config.checks import validate_config
+from motion_rvq.inference import load_tokenizer, resolve_device
+from motion_rvq.metrics import bits_per_second
+from motion_rvq.protocol import first_crops, read_eval_split, run_protocol
+from motion_rvq.runs.data import data_choice, make_datamodule
+from motion_rvq.runs.ddp import LaunchedRanks, launched_as_rank_zero
+from motion_rvq.training.callbacks import ExactResume, MetricsJson, ValidateAtEnd, write_metrics
+from motion_rvq.training.checkpoints import (
+    CHECKPOINT_DIR,
+    AtomicCheckpointIO,
+    LastCheckpoint,
+    Preempted,
+    best_checkpoint,
+    check_compatible,
+    checkpoint_step,
+    last_checkpoint,
+    load_checkpoint,
+    remove_partial_writes,
+    resume_checkpoint,
+    save_best_if_none,
+    saved_step,
+)
+from motion_rvq.training.logging import make_progress_bar, quiet_lightning_tips, run_logger
+from motion_rvq.training.media import ValidationMedia
+from motion_rvq.training.module import RVQVAEModule
+
+METRICS_FILE = "metrics.json"
+TRAIN_SPLIT_KEY = "train_split/mpjpe_mm"
+
+
+def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
+    """Train as `cfg` says, in `run_dir`; returns the final metrics (also in metrics.json)."""
+    quiet_lightning_tips()
+    run_dir = Path(run_dir)
+    metrics_path = run_dir / METRICS_FILE
+    trainer = None
+    metrics_cb = MetricsJson(metrics_path)
+    last_cb = LastCheckpoint(last_checkpoint(run_dir), int(cfg.callbacks.checkpoint.every_n_train_steps))
+    rank_zero = launched_as_rank_zero()
+    try:
+        validate_config(cfg)
+        if rank_zero:
+            remove_partial_writes(run_dir / CHECKPOINT_DIR)
+            if not metrics_path.is_file():  # a run killed before its first validation has one too
+                write_metrics(metrics_path, "running", 0, {})
+        ckpt_path = cfg.get("ckpt_path")
+        if ckpt_path:
+            checkpoint = load_checkpoint(ckpt_path)  # fail early, naming the file, if it cannot be used
+        L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+        datamodule = instantiate(cfg.data, _convert_="all")
+        datamodule.prepare_data()
+        datamodule.setup("fit")
+        module = RVQVAEModule(
+            model=OmegaConf.to_container(cfg.model, resolve=True),
+            loss=OmegaConf.to_container(cfg.loss, resolve=True),
+            optim=OmegaConf.to_container(cfg.optim, resolve=True),
+            feature_dim=int(datamodule.feature_dim),
+            skeleton=datamodule.skeleton,
+            fps=datamodule.fps,
+            mean=datamodule.mean,
+            std=datamodule.std,
+            data=OmegaConf.to_container(cfg.data, resolve=True),  # so eval and tokenize find it
+            data_name=data_choice(cfg),
+            num_examples=int(cfg.callbacks.num_render_motions),
+        )
+        resumed_step = None
+        if ckpt_path:
+            check_compatible(ckpt_path, checkpoint, module)
+            resumed_step = checkpoint_step(checkpoint)
+            del checkpoint
+        elif cfg.get("resume"):
+            ckpt_path, resumed_step = resume_checkpoint(
+                run_dir, module, bool(cfg.get("resume_fallback")), rank_zero
+            )
+        logger = run_logger(cfg, run_dir, bool(ckpt_path or cfg.get("resume")), resumed_step)
+        best_cb = best_checkpoint(run_dir, cfg.callbacks.checkpoint.monitor)
+        callbacks = [
+            metrics_cb,
+            ExactResume(),
+            best_cb,
+            last_cb,
+            ValidateAtEnd(),
+            ValidationMedia(),
+            *(instantiate(extra) for extra in cfg.callbacks.get("extra") or []),
+        ]
+        bar = make_progress_bar(cfg.callbacks.progress_bar)
+        if bar is not None:
+            callbacks.append(bar)
+        trainer = L.Trainer(
+            **OmegaConf.to_container(cfg.trainer, resolve=True),
+            logger=logger,
+            callbacks=callbacks,
+            plugins=[AtomicCheckpointIO()],
+            default_root_dir=str(run_dir),
+            enable_progress_bar=bar is not None,
+        )
+        with LaunchedRanks(cfg, run_dir, ckpt_path, trainer):
+            try:
+                trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
+            except Preempted:
+                step = last_cb.stopped_at or trainer.global_step
+                if trainer.is_global_zero:
+                    write_metrics(
+                        metrics_path,
+                        "interrupted",
+                        step,
+                        metrics_cb.collect(trainer),
+                        note="SIGTERM: stopped after writing checkpoints/last.ckpt; resume to continue",
+                    )
+                return {"status": "interrupted", "step": step}
+            if trainer.interrupted:
+                raise RuntimeError("training was interrupted")
+            validated = getattr(trainer.lightning_module, "last_validated_step", None)
+            if validated != trainer.global_step:  # the same launched ranks validate
+                trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
+                save_best_if_none(trainer, best_cb, run_dir)
+        final = {**metrics_cb.collect(trainer)}
+        step = trainer.global_step or saved_step(last_checkpoint(run_dir))
+        if trainer.is_global_zero and rank_zero:
+            write_metrics(metrics_path, "completed", step, final)
+        return {"status": "completed", "step": step, **final}
+    except BaseException as e:
+        step = trainer.global_step if trainer is not None else 0
+        metrics = metrics_cb.collect(trainer) if trainer is not None else {}
+        if rank_zero:
+            write_metrics(metrics_path, "failed", step, metrics, error=f"{type(e).__name__}: {e}")
+        raise
+
+
+def final_split_figures(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
+    """What metrics.json adds after a completed run: `bits_per_second` of the tokens, and with
+    `eval_train_split` the final model's MPJPE on the train split (whole motions, by the
+    protocol of motion-rvq-eval), beside the held-out val/mpjpe_mm."""
+    model = cfg.model
+    figures = {
+        "bits_per_second": bits_per_second(
+            int(model.num_quantizers),
+            int(model.num_embeddings),
+            float(cfg.data.get("fps") or 20.0),
+            int(model.downsampling_ratio),
+        )
+    }
+    last = last_checkpoint(run_dir)
+    if cfg.get("eval_train_split") and last.is_file():
+        tokenizer = load_tokenizer(last, map_location=resolve_device("auto"))
+        dm = make_datamodule(cfg)
+        motions = read_eval_split(dm, "train").motions
+        starts, crops = first_crops(np.asarray([len(m) for m in motions]), int(dm.max_length))
+        order = np.arange(len(motions))
+        result = run_protocol(tokenizer, motions, starts, crops, order, batch_size=32, details=False)
+        figures[TRAIN_SPLIT_KEY] = result["mpjpe_mm"]
+    return figures
+
+
+def add_final_figures(cfg: DictConfig, run_dir: Path, result: dict[str, Any]) -> dict[str, Any]:
+    """`result` with `final_split_figures`, also written into the run's metrics.json."""
+    if result.get("status") != "completed" or not launched_as_rank_zero():
+        return result
+    figures = final_split_figures(cfg, run_dir)
+    path = run_dir / METRICS_FILE
+    saved = json.loads(path.read_text()) if path.is_file() else {}
+    save_json_atomic(path, {**saved, **figures})
+    return {**result, **figures}
