@@ -44,6 +44,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from motion_rvq.training.checkpoints import last_checkpoint
+
 HERE = Path(__file__).resolve().parent
 STEPS = 60
 EVERY = 10  # checkpoint interval of these runs: the most steps a kill may cost
@@ -68,6 +70,14 @@ PHASES = ("step", "validation", "checkpoint write")
 def train_command() -> list[str]:
     here = Path(sys.executable).with_name("motion-rvq-train")
     return [str(here)] if here.exists() else [sys.executable, "-m", "motion_rvq.train"]
+
+
+def train(*overrides: str, env: dict[str, str] | None = None, check: bool = False, timeout: int = 300):
+    """motion-rvq-train with `overrides`, to the end: the finished process (text output kept)."""
+    return subprocess.run(
+        [*train_command(), *overrides], env=env or child_env(), check=check, capture_output=True, text=True,
+        timeout=timeout,
+    )  # fmt: skip
 
 
 def child_env(probe_log: Path | None = None) -> dict[str, str]:
@@ -216,7 +226,7 @@ def kill_once(
             "validation": last == "val_batch",
             "checkpoint write": last == "write",
         }[phase]
-        last_ckpt = run_dir / "checkpoints" / "last.ckpt"
+        last_ckpt = last_checkpoint(run_dir)
         resumed_from = state(last_ckpt)[0] if last_ckpt.is_file() else 0
         return Kill(phase, steps_done(events), resumed_from, whole_files(run_dir), landed)
     finally:
@@ -243,7 +253,7 @@ def kill_and_resume_run(
     if done.returncode != 0:
         result.detail = f"resume exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
         return result
-    step, weights = state(run_dir / "checkpoints" / "last.ckpt")
+    step, weights = state(last_checkpoint(run_dir))
     status = json.loads((run_dir / "metrics.json").read_text()).get("status")
     result.recovered = step == reference[0] and bitwise_equal(weights, reference[1]) and status == "completed"
     if not result.recovered:
@@ -257,18 +267,12 @@ def reference_run(root: Path) -> tuple[tuple[int, dict], float]:
     run_dir, log = root / "reference", root / "probe-reference.log"
     env = child_env(log)
     env.update(FAULT_PROBE_VAL_HOLD="0", FAULT_PROBE_WRITE_HOLD="0")
-    subprocess.run(
-        [*train_command(), *RUN, PROBE, f"hydra.run.dir={run_dir}"],
-        env=env,
-        check=True,
-        capture_output=True,
-        timeout=600,
-    )
+    train(*RUN, PROBE, f"hydra.run.dir={run_dir}", env=env, check=True, timeout=600)
     lines = [line.split() for line in log.read_text().splitlines()]
     starts = {int(v): float(t) for e, v, t in lines if e == "step_start"}
     ends = {int(v) - 1: float(t) for e, v, t in lines if e == "step_end"}
     durations = sorted(ends[s] - starts[s] for s in starts if s in ends)
-    return state(run_dir / "checkpoints" / "last.ckpt"), durations[len(durations) // 2]
+    return state(last_checkpoint(run_dir)), durations[len(durations) // 2]
 
 
 def sigterm_run(root: Path, reference, rng: random.Random) -> dict:
@@ -284,13 +288,11 @@ def sigterm_run(root: Path, reference, rng: random.Random) -> dict:
     _, err = proc.communicate(timeout=120)
     took = time.monotonic() - sent
     done_at = steps_done(probe_events(log))
-    ckpt_step = state(run_dir / "checkpoints" / "last.ckpt")[0]
+    ckpt_step = state(last_checkpoint(run_dir))[0]
     status = json.loads((run_dir / "metrics.json").read_text()).get("status")
     lines = [ln for ln in err.strip().splitlines() if ln.strip() and not ln.startswith("[")]
-    resumed = subprocess.run(
-        [*train_command(), f"resume={run_dir}"], env=env, capture_output=True, timeout=600
-    )
-    step, weights = state(run_dir / "checkpoints" / "last.ckpt")
+    resumed = train(f"resume={run_dir}", env=env, timeout=600)
+    step, weights = state(last_checkpoint(run_dir))
     return {
         "exit_code": proc.returncode,
         "seconds_to_exit": round(took, 2),
@@ -346,13 +348,7 @@ def bad_configs(root: Path, count: int | None = None) -> list[dict]:
     out = []
     for override, needles in BAD_CONFIGS[:count]:
         run_dir = root / "bad-config" / str(len(out))
-        proc = subprocess.run(
-            [*train_command(), *RUN, override, f"hydra.run.dir={run_dir}"],
-            env=child_env(),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        proc = train(*RUN, override, f"hydra.run.dir={run_dir}")
         clear, line = one_line_error(proc, *needles)
         started = (run_dir / "checkpoints").exists() or (run_dir / "tensorboard").exists()
         out.append({"input": override, "clear": clear and not started, "message": line})
@@ -360,7 +356,7 @@ def bad_configs(root: Path, count: int | None = None) -> list[dict]:
 
 
 def bad_checkpoints(root: Path, reference_dir: Path) -> list[dict]:
-    good = reference_dir / "checkpoints" / "last.ckpt"
+    good = last_checkpoint(reference_dir)
     data = good.read_bytes()
     cases = []
     bad_dir = root / "bad-ckpt"
@@ -381,65 +377,28 @@ def bad_checkpoints(root: Path, reference_dir: Path) -> list[dict]:
     torch.save(ckpt, pickled)
     cases.append(("checkpoint that needs pickle", pickled, ("pickled.ckpt", "pickle")))
     other_dir = root / "other-config"
-    subprocess.run(
-        [
-            *train_command(),
-            *RUN,
-            "model.num_embeddings=64",
-            "trainer.max_steps=2",
-            f"hydra.run.dir={other_dir}",
-        ],
-        env=child_env(),
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
+    train(*RUN, "model.num_embeddings=64", "trainer.max_steps=2", f"hydra.run.dir={other_dir}", check=True)
     cases.append(
         (
             "checkpoint of another config",
-            other_dir / "checkpoints" / "last.ckpt",
+            last_checkpoint(other_dir),
             ("last.ckpt", "model.num_embeddings"),
         )
     )
     out = []
     for name, path, needles in cases:
-        proc = subprocess.run(
-            [
-                *train_command(),
-                *RUN,
-                f"ckpt_path={path}",
-                f"hydra.run.dir={root / 'bad-ckpt-run' / str(len(out))}",
-            ],
-            env=child_env(),
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        proc = train(*RUN, f"ckpt_path={path}", f"hydra.run.dir={root / 'bad-ckpt-run' / str(len(out))}")
         clear, line = one_line_error(proc, *needles)
         out.append({"input": name, "clear": clear, "message": line})
     # resume with a corrupted last.ckpt: refused with a hint; with resume_fallback=true it resumes
     run_dir = root / "fallback"
-    subprocess.run(
-        [*train_command(), *RUN, "trainer.max_steps=30", f"hydra.run.dir={run_dir}"],
-        env=child_env(),
-        check=True,
-        capture_output=True,
-        timeout=300,
-    )
-    last = run_dir / "checkpoints" / "last.ckpt"
+    train(*RUN, "trainer.max_steps=30", f"hydra.run.dir={run_dir}", check=True)
+    last = last_checkpoint(run_dir)
     last.write_bytes(last.read_bytes()[:1000])
-    refused = subprocess.run(
-        [*train_command(), f"resume={run_dir}"], env=child_env(), capture_output=True, text=True, timeout=300
-    )
+    refused = train(f"resume={run_dir}")
     clear, line = one_line_error(refused, "last.ckpt", "resume_fallback")
     out.append({"input": "resume with a corrupted last.ckpt", "clear": clear, "message": line})
-    fallback = subprocess.run(
-        [*train_command(), f"resume={run_dir}", "resume_fallback=true"],
-        env=child_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    fallback = train(f"resume={run_dir}", "resume_fallback=true")
     step = state(last)[0] if fallback.returncode == 0 else None
     out.append(
         {

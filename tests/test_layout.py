@@ -4,6 +4,7 @@ that are siblings, modules of a readable size, one definition of the shared cons
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -149,3 +150,21 @@ def test_the_protocol_unit_is_defined_once():
         and any(isinstance(t, ast.Name) and t.id == "UNIT" for t in node.targets)
     ]
     assert len(definitions) == 1, definitions
+
+
+def test_the_readme_layout_names_every_module():
+    """Every module of motion_rvq/ and datamodules/ (model/ and features/ as folders) is named in
+    the README's Layout section, and every .py name there exists."""
+    readme = (ROOT / "README.md").read_text()
+    layout = readme.split("## Layout", 1)[1].split("```", 2)[1]
+    named = set(re.findall(r"[\w]+\.py", layout))
+    modules = {
+        path.name
+        for path in sources().values()
+        if path.name != "__init__.py" and not {"model", "features"} & set(path.relative_to(ROOT).parts)
+    }
+    assert modules - named == set()
+    assert named - modules - {"main_job.py", "test_readme.py"} == set()
+    assert all(
+        f"{folder}/" in layout for folder in ("model", "features", "config", "training", "runs", "cli")
+    )

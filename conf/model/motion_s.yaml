@@ -1,4 +1,4 @@
-# The seed card's Motion-S RVQ-VAE: RVQVAE's arguments at their defaults (the model schema reads
+# The Motion-S RVQ-VAE: RVQVAE's arguments at their defaults (the model schema reads
 # them from motion_rvq/model/rvqvae.py), on the data's features; model.<argument>=value sets one.
 # compile: torch.compile of encoder and decoder, in place (checkpoints are the same either way):
 # false, true (inductor) or a torch.compile backend name. Not part of the saved model config.

@@ -4,11 +4,9 @@ Evaluates a checkpoint on a split (default test) by the published tokenizer prot
 (`motion_rvq.protocol`: crops, repeats and what their interval means), with the checkpoint's
 model and normalisation statistics.
 
-The data. `motion-rvq-eval ckpt_path=P` evaluates on the data P was trained on (saved in the
-checkpoint; for an older checkpoint the `data` of its run's config.yaml, beside the checkpoint or
-one level up), with any `data.key=value` of the command line on top; `data=NAME` on the command
-line chooses other data. Without either it falls back to data=demo and says so. eval.json and
-the summary line name the data and split.
+The data: the checkpoint's own training data, with the command line's `data.key=value` on top,
+unless `data=NAME` is given (`motion_rvq.runs.data.choose_data`); eval.json and the summary line
+name the data and split.
 
 Writes `eval.json` (atomically) in the run dir and prints one summary line.
 """

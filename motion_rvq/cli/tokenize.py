@@ -6,15 +6,8 @@ train, val and test) to `O/<name>.npy`: int16 (num_quantizers, ceil(T / ratio)),
 `O/index.json`: names, splits, lengths in frames, token lengths, the checkpoint's path and
 config, num_quantizers, num_embeddings, downsampling_ratio, fps. Every file is written atomically.
 
-The way back (motion_rvq.inference):
-
-```python
-from motion_rvq.inference import load_tokenizer, load_tokens
-tok = load_tokenizer(index["ckpt_path"])
-tokens = load_tokens(f"{O}/{name}.npy")                      # (num_quantizers, n) int16
-features = tok.tokens_to_features(tokens, length=T)          # raw (T, D); tokens[:k] for coarser motion
-joints = tok.tokens_to_joints(tokens, length=T)              # (T, J, 3) metres
-```
+The way back: `motion_rvq.inference` (load_tokenizer, load_tokens, Tokenizer.tokens_to_features
+and tokens_to_joints; `tokens[:k]` for coarser motion).
 
 The data is the checkpoint's own training data unless `data=NAME` is given (as for
 motion-rvq-eval). Motion names are plain file names (a split file line `../x` or `/abs/x` is an
