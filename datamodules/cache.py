@@ -12,6 +12,10 @@ data_dir/Mean.npy, Std.npy           (263,) float32       compute_mean_std over 
 data_dir/builder.json                the manifest, written last
 ```
 
+A `MotionSet` may name another skeleton (`"kit21"`: (T, 21, 3) joints, 251 dims) and carry
+extra JSON files (`extra_files`, e.g. `motion-rvq-prepare`'s `index.json`), written with the
+rest; the manifest's summary lists them and a build without them is incomplete.
+
 `new_joints` holds what `recover_joints` gives back from `new_joint_vecs` (as HumanML3D's own
 `new_joints` does), so a check or a render needs no feature code.
 
@@ -37,7 +41,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +64,7 @@ FEATURES_DIR = "new_joint_vecs"
 JOINTS_DIR = "new_joints"
 _FINGERPRINTED_KEYS = ("builder", "version", "params", "source_fingerprint", "code_fingerprint")
 _MKDTEMP_RANDOM_CHARS = 8  # tempfile.mkdtemp names are the prefix and 8 random characters
+BATCH_MOTIONS = 256  # motions of one length through the feature pipeline at a time (bounds memory)
 
 log = logging.getLogger(__name__)
 
@@ -70,12 +75,16 @@ class MotionSet:
 
     joints: name -> (T, 22, 3) metres, Y up, anywhere on the floor and facing anywhere (the
     feature pipeline normalises both); T >= 2. splits: "train", "val", "test" -> names, each
-    name in exactly one split; train non-empty.
+    name in exactly one split; train non-empty. skeleton: the joints' skeleton ("smpl22", or
+    "kit21": (T, 21, 3) in KIT-ML's millimetres). extra_files: file name -> JSON-serialisable
+    object, written beside the layout's files.
     """
 
     joints: Mapping[str, np.ndarray]
     splits: Mapping[str, Sequence[str]]
     fps: float = 20.0
+    skeleton: str = "smpl22"
+    extra_files: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if set(self.splits) != set(SPLITS):
@@ -92,6 +101,11 @@ class MotionSet:
             missing = sorted(set(self.joints) - set(listed))[:5]
             unknown = sorted(set(listed) - set(self.joints))[:5]
             raise ValueError(f"splits do not cover the motions: unsplit {missing}, unknown {unknown}")
+        bad_extra = [n for n in self.extra_files if name_problem(n) is not None or not n.endswith(".json")]
+        if bad_extra or MANIFEST in self.extra_files:
+            raise ValueError(
+                f"extra_files: expected plain *.json file names other than {MANIFEST}, got {bad_extra}"
+            )
 
 
 def build_cached(
@@ -189,6 +203,7 @@ def is_complete(data_dir: str | os.PathLike, expected: Mapping[str, Any]) -> boo
     except OSError:
         return False
     required = [data_dir / "Mean.npy", data_dir / "Std.npy"]
+    required += [data_dir / str(n) for n in manifest.get("summary", {}).get("extra_files", [])]
     required += [data_dir / sub / f"{n}.npy" for n in names for sub in (FEATURES_DIR, JOINTS_DIR)]
     return all(p.is_file() for p in required)
 
@@ -260,18 +275,21 @@ def write_motion_set(out_dir: Path, motions: MotionSet) -> dict[str, Any]:
     """Write `motions` into `out_dir` in the HumanML3D layout (no manifest) and summarise it.
 
     Motions of equal length go through the feature pipeline together (it takes leading batch
-    dims). Returns {"motions", "frames" (feature frames), "seconds", "splits": {split: count},
-    "feature_dim"}.
+    dims), at most BATCH_MOTIONS at a time. Returns {"motions", "frames" (feature frames),
+    "seconds", "splits": {split: count}, "feature_dim"}, and "extra_files" (their names) when
+    there are any.
     """
     features: dict[str, np.ndarray] = {}
-    for names in _group_by_length(motions.joints).values():
-        joints = np.stack([np.asarray(motions.joints[n], dtype=np.float64) for n in names])
-        batch_features = np.asarray(joints_to_features(joints), dtype=np.float32)
-        normalised = np.asarray(normalize_motion_positions(joints), dtype=np.float32)[:, :-1]
-        for name, motion_features, motion_joints in zip(names, batch_features, normalised, strict=True):
-            save_npy_atomic(out_dir / FEATURES_DIR / f"{name}.npy", motion_features)
-            save_npy_atomic(out_dir / JOINTS_DIR / f"{name}.npy", motion_joints)
-            features[name] = motion_features
+    skeleton = motions.skeleton
+    for group in _group_by_length(motions.joints).values():
+        for names in (group[i : i + BATCH_MOTIONS] for i in range(0, len(group), BATCH_MOTIONS)):
+            joints = np.stack([np.asarray(motions.joints[n], dtype=np.float64) for n in names])
+            batch_features = np.asarray(joints_to_features(joints, skeleton), dtype=np.float32)
+            normalised = np.asarray(normalize_motion_positions(joints, skeleton), dtype=np.float32)[:, :-1]
+            for name, motion_features, motion_joints in zip(names, batch_features, normalised, strict=True):
+                save_npy_atomic(out_dir / FEATURES_DIR / f"{name}.npy", motion_features)
+                save_npy_atomic(out_dir / JOINTS_DIR / f"{name}.npy", motion_joints)
+                features[name] = motion_features
     mean, std = compute_mean_std(features[n] for n in motions.splits["train"])
     save_npy_atomic(out_dir / "Mean.npy", mean)
     save_npy_atomic(out_dir / "Std.npy", std)
@@ -280,14 +298,19 @@ def write_motion_set(out_dir: Path, motions: MotionSet) -> dict[str, Any]:
     lists["all"] = lists["train_val"] + lists["test"]
     for split, names in lists.items():
         save_text_atomic(out_dir / f"{split}.txt", "".join(f"{n}\n" for n in names))
+    for name, content in motions.extra_files.items():
+        save_json_atomic(out_dir / name, content)
     frames = sum(len(f) for f in features.values())
-    return {
+    summary = {
         "motions": len(features),
         "frames": frames,
         "seconds": frames / motions.fps,
         "splits": {split: len(motions.splits[split]) for split in SPLITS},
         "feature_dim": int(mean.shape[0]),
     }
+    if motions.extra_files:
+        summary["extra_files"] = sorted(motions.extra_files)
+    return summary
 
 
 def _group_by_length(joints: Mapping[str, np.ndarray]) -> dict[int, list[str]]:

@@ -11,7 +11,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("motion_rvq", "datamodules")
-COMMANDS = ("train", "eval", "tokenize", "summarize", "render")
+COMMANDS = ("train", "eval", "tokenize", "summarize", "render", "prepare")
 MAX_LINES = 450
 
 

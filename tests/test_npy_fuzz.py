@@ -13,13 +13,13 @@ import contextlib
 import io
 import os
 import pickle
-import signal
 import tracemalloc
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+from guards import time_limit
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
@@ -38,25 +38,6 @@ FUZZ = settings(
 NAME = "fuzzed.npy"
 FLOATS = ["<f2", "<f4", ">f4", "<f8", ">f8"]
 OTHERS = ["<i4", "|u1", "|b1", "<c8", ">c16", "<U3", "|S3", "<M8[s]", "<m8[ms]", [("a", "<f4"), ("b", "<i2")]]
-
-
-@contextlib.contextmanager
-def time_limit(seconds: float = 60.0):
-    """Fail an example that takes `seconds`: a guard against a hang, far above any real example (no deadline)."""
-
-    def hang(*_):
-        raise TimeoutError(f"an example took over {seconds} s: the reader hangs")
-
-    if not hasattr(signal, "setitimer"):  # not on Windows: hypothesis's deadline only
-        yield
-        return
-    previous = signal.signal(signal.SIGALRM, hang)
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
 
 
 class PickleInvoked(BaseException):

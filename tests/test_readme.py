@@ -44,6 +44,7 @@ KNOWN = (
     "motion-rvq-tokenize",
     "motion-rvq-summarize",
     "motion-rvq-render",
+    "motion-rvq-prepare",
     "python -m motion_rvq.",
 )
 # trainer.max_steps for a training command; a resume continues past the first cap
@@ -69,11 +70,11 @@ def _available(need: str) -> bool:
 class Readme:
     """What the commands run so far left behind, for the placeholders of the next ones."""
 
-    def __init__(self, root: Path, humanml3d: Path) -> None:
+    def __init__(self, root: Path, humanml3d: Path, mocap: Path) -> None:
         self.root = root
         self.home = root / "home"
         self.home.mkdir()
-        self.places = {"/path/to/HumanML3D": str(humanml3d)}
+        self.places = {"/path/to/HumanML3D": str(humanml3d), "/path/to/mocap": str(mocap)}
         self.seen: set[str] = set()
         self.ran_in: dict[str, Path] = {}  # README command -> the directory it ran in
         self.count = 0
@@ -153,11 +154,14 @@ def command_parts(snippet: Snippet) -> list[str]:
 
 @pytest.fixture(scope="module")
 def readme(tmp_path_factory: pytest.TempPathFactory) -> Readme:
+    from test_prepare import write_round_trip_files
+
     from datamodules.synthetic import build_synthetic_dataset
 
     root = tmp_path_factory.mktemp("readme")
     humanml3d = build_synthetic_dataset(root / "HumanML3D", num_motions=48, min_frames=64, seed=3)
-    return Readme(root, humanml3d)
+    write_round_trip_files(root / "mocap")  # the BVH files of the README's worked example
+    return Readme(root, humanml3d, root / "mocap")
 
 
 @pytest.mark.parametrize("snippet", SNIPPETS, ids=[s.label[:70] for s in SNIPPETS])
