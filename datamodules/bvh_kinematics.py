@@ -91,5 +91,5 @@ def forward_kinematics(bvh) -> tuple[np.ndarray, np.ndarray]:
                 cols[b], cols[c] = cols[b] * cos + cols[c] * sin, cols[c] * cos - cols[b] * sin
         for c in range(3):
             columns[j, c] = cols[c]
-    rotations = np.ascontiguousarray(columns.transpose(2, 0, 3, 1))  # [j, c, t, r] -> [t, j, r, c]
-    return np.ascontiguousarray(positions.transpose(1, 0, 2)), rotations
+    # views, not copies: a caller that needs the positions only (motion-rvq-prepare) pays nothing more
+    return positions.transpose(1, 0, 2), columns.transpose(2, 0, 3, 1)  # [j, c, t, r] -> [t, j, r, c]
