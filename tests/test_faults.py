@@ -275,6 +275,10 @@ def test_resume_with_a_corrupted_last_checkpoint_and_fallback(run, commands, tmp
 
 
 # --------------------------------------------------------------------------- weights_only
+# the one load that may unpickle: the user's T2M evaluator behind evaluator.trust_checkpoint=true
+OPTED_IN = {("files.py", "torch.load(path, map_location=device, weights_only=False)")}
+
+
 def test_every_checkpoint_load_uses_weights_only():
     loads = []
     for path in [
@@ -286,6 +290,8 @@ def test_every_checkpoint_load_uses_weights_only():
         for match in re.finditer(r"torch\.load\(", text):
             call = text[match.start() : text.find(")", match.end()) + 1]
             loads.append((path.name, call))
+            if (path.name, call) in OPTED_IN:
+                continue
             assert "weights_only=True" in call, f"{path}: {call}"
         for match in re.finditer(r"\.(fit|validate|test)\([^)]*ckpt_path", text):
             call = text[match.start() : text.find(")", match.end()) + 1]
