@@ -2,7 +2,8 @@
 
 Compose, check, train (`motion_rvq.training.fit.run_training`, which tests call in-process on a
 composed config), write results, print where they are. A run directory met again (`resume=`, a
-sweep rerun) is `motion_rvq.runs.resume`'s; the ranks a DDP launcher starts, `motion_rvq.runs.ddp`'s.
+sweep rerun) is `motion_rvq.runs.resume`'s; the ranks a DDP launcher starts, `motion_rvq.runs.ddp`'s;
+one job per run directory, `motion_rvq.runs.lock`'s.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +23,17 @@ from motion_rvq.cli.common import CONFIG_DIR, report_failure
 from motion_rvq.config.checks import checked_hydra_main, validate_config
 from motion_rvq.config.schema import ConfigError
 from motion_rvq.runs.ddp import child_job, launched_as_rank_zero
+from motion_rvq.runs.lock import RunDirLocked, RunLock
 from motion_rvq.runs.resume import RunDirConflict, resume_config, save_run_config, sweep_job_state
 from motion_rvq.training.callbacks import write_metrics
-from motion_rvq.training.checkpoints import CHECKPOINT_DIR
+from motion_rvq.training.checkpoints import (
+    CHECKPOINT_DIR,
+    CheckpointError,
+    NoSpaceLeft,
+    last_checkpoint,
+    no_space_left,
+    pick_resume_checkpoint,
+)
 from motion_rvq.training.fit import METRICS_FILE, TRAIN_SPLIT_KEY, add_final_figures, run_training
 
 
@@ -59,13 +70,44 @@ def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
 
     hydra_cfg = HydraConfig.get()
-    run_dir = Path(hydra_cfg.runtime.output_dir)
-    overrides = list(hydra_cfg.overrides.task)
-    in_sweep = hydra_cfg.mode == RunMode.MULTIRUN
+    run_dir = Path(cfg.resume) if cfg.get("resume") else Path(hydra_cfg.runtime.output_dir)
+    with one_job_in(run_dir):
+        return train(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.mode == RunMode.MULTIRUN)
+
+
+@contextmanager
+def one_job_in(run_dir: Path) -> Iterator[None]:
+    """While the block runs, this job holds `run_dir`'s lock (`motion_rvq.runs.lock`); another
+    job there already: one line naming it, exit code 1 (a sweep stops there). The ranks that a
+    launcher started other than rank 0 take none: their job's launching rank holds it."""
+    if not launched_as_rank_zero():
+        yield
+        return
+    lock = RunLock(run_dir)
+    try:
+        dead = lock.take()
+    except RunDirLocked as e:
+        print(f"motion-rvq-train: {e}", file=sys.stderr)
+        sys.exit(1)
+    except OSError as e:
+        print(
+            f"motion-rvq-train failed: cannot write the lock {lock.path}: {e.strerror or e}", file=sys.stderr
+        )
+        sys.exit(1)
+    if dead is not None:
+        print(f"motion-rvq-train: took over {lock.path} from a job that is gone: {dead.describe()}")
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) -> float | None:
+    """The job in `run_dir` (a new run, `resume=`, or a sweep job met again); the monitored
+    figure, for a sweeper, or None."""
     start = time.perf_counter()
     try:
         if cfg.get("resume"):
-            run_dir = Path(cfg.resume)
             cfg = resume_config(cfg, run_dir, overrides)
         elif in_sweep:
             state = sweep_job_state(cfg, run_dir, overrides)
@@ -83,9 +125,21 @@ def main(cfg: DictConfig) -> float | None:
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
     except Exception as e:
-        if not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError):
-            write_metrics(run_dir / METRICS_FILE, "failed", 0, {}, error=f"{type(e).__name__}: {e}")
-        report_failure("motion-rvq-train", e, run_dir, traceback_log=not isinstance(e, ConfigError))
+        full = no_space_left(e, run_dir)
+        try:
+            if not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError):
+                reason = full if full is not None else e
+                write_metrics(
+                    run_dir / METRICS_FILE, "failed", 0, {}, error=f"{type(reason).__name__}: {reason}"
+                )
+        except OSError:
+            if full is None:
+                raise
+            full = NoSpaceLeft(full.path, full.needed, unwritten=run_dir / METRICS_FILE)
+        if full is not None:
+            print(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", file=sys.stderr)
+        else:
+            report_failure("motion-rvq-train", e, run_dir, traceback_log=not isinstance(e, ConfigError))
         if in_sweep:
             return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
         sys.exit(1)
@@ -99,6 +153,27 @@ def main(cfg: DictConfig) -> float | None:
     print(_summary(result, run_dir, time.perf_counter() - start))
     value = result.get("val/mpjpe_mm")
     return value if isinstance(value, float) else None
+
+
+def no_space_advice(full: NoSpaceLeft, run_dir: Path) -> str:
+    """What a run stopped by a full disk tells its user: the file and the room it needed, what
+    could not be recorded, the last good checkpoint and how to continue from it."""
+    parts = [str(full)]
+    if full.unwritten is not None:
+        parts.append(f"{full.unwritten} could not be written either (it may still say 'running')")
+    try:
+        path, step, _ = pick_resume_checkpoint(run_dir / CHECKPOINT_DIR, fallback=True)
+    except CheckpointError:
+        path, step = None, None
+    if path is None:
+        parts.append("no checkpoint was written yet: free some space, then start the run again")
+    else:
+        fallback = "" if path == last_checkpoint(run_dir) else " resume_fallback=true"
+        parts.append(
+            f"the last good checkpoint is {path} (step {step}); free some space, then continue with: "
+            f"motion-rvq-train resume={run_dir}{fallback}"
+        )
+    return "; ".join(parts)
 
 
 def cli() -> None:

@@ -2,7 +2,9 @@
 
 - Files: every checkpoint is written beside its final name and renamed into place
   (`AtomicCheckpointIO`), and read with `weights_only=True` with an error naming the file
-  (`load_checkpoint`).
+  (`load_checkpoint`). A write that finds the disk full is `NoSpaceLeft`, naming the file and
+  about how much room it needed; `no_space_left` recognises the other writes of a run
+  (metrics.json, TensorBoard events) failing so.
 - Which: `last.ckpt` every N steps, at the end and on SIGTERM, the one it replaces kept as
   `previous.ckpt` (`LastCheckpoint`); `best-stepNNNNNN.ckpt` by the monitored metric after each
   validation (`best_checkpoint`).
@@ -27,7 +29,9 @@ import torch.distributed as dist
 from lightning.fabric.utilities.types import _PATH
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from motion_rvq import disk_full
 from motion_rvq.atomic import atomic_write
+from motion_rvq.disk_full import NoSpaceLeft, checkpoint_bytes, is_disk_full
 
 CHECKPOINT_DIR = "checkpoints"
 LAST_CKPT = "last.ckpt"
@@ -74,17 +78,29 @@ def load_checkpoint(
     return checkpoint
 
 
+def no_space_left(error: BaseException, run_dir: str | os.PathLike | None = None) -> NoSpaceLeft | None:
+    """`error` as a NoSpaceLeft (`motion_rvq.disk_full`) if it is a write that found no space, the
+    room needed at least a checkpoint's (`run_dir`'s last.ckpt, which the run writes next)."""
+    return disk_full.no_space_left(error, last_checkpoint(run_dir) if run_dir is not None else None)
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
     """Writes each checkpoint beside its final name and renames it into place, after fsync.
 
     A file under a final checkpoint name is therefore always a whole checkpoint, also when the
-    process is killed mid-write. Loads use `weights_only=True` and name the file on failure.
+    process is killed mid-write or the disk fills (`NoSpaceLeft`, the file under its final name
+    left as it was). Loads use `weights_only=True` and name the file on failure.
     """
 
     def save_checkpoint(
         self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None
     ) -> None:
-        atomic_write(path, lambda f: torch.save(checkpoint, f))
+        try:
+            atomic_write(path, lambda f: torch.save(checkpoint, f))
+        except (OSError, RuntimeError) as e:
+            if not is_disk_full(e):
+                raise
+            raise NoSpaceLeft(path, checkpoint_bytes(checkpoint)) from e
 
     def load_checkpoint(
         self, path: _PATH, map_location: Any = None, weights_only: bool | None = None
@@ -380,5 +396,11 @@ def keep_copy(src: Path, dst: Path) -> None:
     try:
         os.link(src, tmp)
     except OSError:
-        shutil.copyfile(src, tmp)
+        try:
+            shutil.copyfile(src, tmp)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            if is_disk_full(e):
+                raise NoSpaceLeft(dst, src.stat().st_size) from e
+            raise
     os.replace(tmp, dst)

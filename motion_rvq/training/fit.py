@@ -24,12 +24,14 @@ from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
     AtomicCheckpointIO,
     LastCheckpoint,
+    NoSpaceLeft,
     Preempted,
     best_checkpoint,
     check_compatible,
     checkpoint_step,
     last_checkpoint,
     load_checkpoint,
+    no_space_left,
     remove_partial_writes,
     resume_checkpoint,
     save_best_if_none,
@@ -137,8 +139,19 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
+        full = no_space_left(e, run_dir)  # a full disk said as users need it: the file, the room needed
+        reason = full if full is not None else e
         if rank_zero:
-            write_metrics(metrics_path, "failed", step, metrics, error=f"{type(e).__name__}: {e}")
+            try:
+                write_metrics(
+                    metrics_path, "failed", step, metrics, error=f"{type(reason).__name__}: {reason}"
+                )
+            except OSError:
+                if full is None:
+                    raise
+                full = NoSpaceLeft(full.path, full.needed, unwritten=metrics_path)
+        if full is not None and full is not e:
+            raise full from e
         raise
 
 
