@@ -3,6 +3,7 @@
 # run's config.yaml; data.key=value overrides apply on top). data=NAME evaluates on other data.
 defaults:
   - data: demo      # used only when data= is given, or when the checkpoint has no run config.yaml
+  - evaluator: default   # evaluator.dir=<the downloaded checkpoints/ folder>: FID and Diversity too
   - paths: default
   - hydra: default
   - _self_
@@ -11,7 +12,13 @@ ckpt_path: null     # required: a .ckpt written by motion-rvq-train
 split: test         # train | val | test (the datamodule's length filters apply, as in validation)
 batch_size: 32
 repeats: 20         # see motion_rvq/protocol.py: with crop=first every repeat gives the same number
-crop: first         # first: whole motions from frame 0 | random: the evaluation loaders' random crops
+crop: first         # protocol=mpjpe: first (whole motions from frame 0) | random (the loaders' random crops)
+eval:
+  # auto: momask when an evaluator is given, else mpjpe. momask: MoMask's evaluation loader (random
+  # crops, batches of 32, the last one dropped; each batch reconstructed zero-padded to max_length
+  # as a whole), FID and Diversity with MPJPE on the same crops. t2mgpt: the same crops, each
+  # reconstructed alone (T2M-GPT). mpjpe: MPJPE alone, by `crop`.
+  protocol: auto
 seed: 42
 device: auto        # auto (cuda when available) | cpu | cuda | cuda:1 ...
 

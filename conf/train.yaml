@@ -7,6 +7,7 @@ defaults:
   - trainer: default
   - logger: tensorboard
   - callbacks: default
+  - evaluator: default
   - paths: default
   - hydra: default
   - experiment: null

@@ -21,6 +21,8 @@ NEEDS = {
     "slurm": "a SLURM cluster (sbatch)",
     "nodes": "several machines",
     "ffmpeg": "ffmpeg on the PATH",
+    "evaluator": "the text-to-motion evaluator's weights, downloaded by the user (never shipped), in "
+    "MOTION_RVQ_T2M_EVALUATOR",
 }
 _MARKER = re.compile(r"\[needs:\s*([a-z0-9_-]+)\s*\]")
 _FENCE = re.compile(r"^[ \t]*```(\w*)\n(.*?)^[ \t]*```", re.S | re.M)

@@ -40,6 +40,13 @@ def test_eval_json_has_the_contract_keys_and_sane_values(trained):
     assert str(trained["ckpt"]) == result["ckpt_path"]
 
 
+def test_eval_json_has_pa_mpjpe_and_the_acceleration_error_beside_mpjpe(trained):
+    result = json.loads((trained["eval"] / "eval.json").read_text())
+    for key in ("pa_mpjpe_mm", "pa_mpjpe_frame_mm", "accel_error_mm"):
+        assert math.isfinite(result[key]) and result[key] > 0, key
+        assert result[f"{key}_ci95"] < 1e-6, key  # crop=first: only the batches reshuffle
+
+
 @pytest.mark.filterwarnings("ignore:.*isinstance.treespec")
 def test_eval_mpjpe_equals_the_modules_validation_mpjpe(trained, compose, tmp_path):
     import lightning as L

@@ -322,7 +322,7 @@ def test_fault_injection_suite(tmp_path):
 
 
 @pytest.mark.parametrize(("config", "argv", "needle"), [
-    ("eval", ["ckpt_path=x", "splt=test"], "unknown key 'splt' in the config; the config has: data, paths, ckpt_path"),
+    ("eval", ["ckpt_path=x", "splt=test"], "unknown key 'splt' in the config; the config has: data, evaluator, paths, ckpt_path"),
     ("tokenize", ["data=kitt"], "data=kitt is not an option of the data group"),
     ("eval", ["ckpt_path=x", "split=test", "data=synthetic"], None),
 ])  # fmt: skip

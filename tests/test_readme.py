@@ -8,6 +8,10 @@ cap (`trainer.max_steps=K`, see CAPS), and the placeholders filled in:
   <run dir>            the run directory of the latest single `motion-rvq-train` run
   <sweep dir>          the sweep directory of the latest `motion-rvq-train -m` run
   /path/to/HumanML3D   a generated directory of HumanML3D's layout (synthetic motion)
+  /path/to/mocap       the BVH files of the README's worked example
+  /path/to/checkpoints the user's downloaded T2M evaluator, from MOTION_RVQ_T2M_EVALUATOR (the
+                       commands that need it say [needs: evaluator]; tests/test_fid_protocol.py
+                       runs them on an evaluator of the same format with random weights)
 
 The set-up steps (`python3 -m venv`, `. .venv/bin/activate`, `pip install`) are what .ci/run
 does before the suite runs; the test runs the rest of their line. A command marked
@@ -51,6 +55,7 @@ KNOWN = (
 CAPS = {"train": 1, "resume": 2}
 PLACEHOLDER = re.compile(r"<[a-z][a-z ]*>|/path/to/[A-Za-z0-9_-]+")
 TIMEOUT = 900  # a hang guard, not a figure
+EVALUATOR_ENV = "MOTION_RVQ_T2M_EVALUATOR"  # the user's downloaded evaluator checkpoints/ folder
 
 SNIPPETS = snippets()
 
@@ -64,6 +69,8 @@ def _available(need: str) -> bool:
         return shutil.which("sbatch") is not None
     if need == "ffmpeg":
         return shutil.which("ffmpeg") is not None
+    if need == "evaluator":  # a downloaded checkpoints/ folder (tests/test_fid_protocol.py runs a random one)
+        return Path(os.environ.get(EVALUATOR_ENV, "/nonexistent")).is_dir()
     return False  # nodes: never on one machine
 
 
@@ -75,6 +82,8 @@ class Readme:
         self.home = root / "home"
         self.home.mkdir()
         self.places = {"/path/to/HumanML3D": str(humanml3d), "/path/to/mocap": str(mocap)}
+        if EVALUATOR_ENV in os.environ:
+            self.places["/path/to/checkpoints"] = os.environ[EVALUATOR_ENV]
         self.seen: set[str] = set()
         self.ran_in: dict[str, Path] = {}  # README command -> the directory it ran in
         self.count = 0

@@ -17,6 +17,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from motion_rvq.config import schema
 from motion_rvq.config.schema import ConfigError
+from motion_rvq.fid import FID_KEY
 
 
 def _section(cfg: DictConfig, key: str) -> dict[str, Any]:
@@ -44,7 +45,14 @@ def validate_config(cfg: DictConfig) -> None:
     schema.build(schema.LossConfig, _section(cfg, "loss"))
     schema.build(schema.OptimConfig, _section(cfg, "optim"))
     _check_trainer(_section(cfg, "trainer"))
-    schema.build(schema.CallbacksConfig, _section(cfg, "callbacks"))
+    callbacks = schema.build(schema.CallbacksConfig, _section(cfg, "callbacks"))
+    evaluator = schema.build(schema.EvaluatorConfig, _section(cfg, "evaluator"))
+    if callbacks.checkpoint.get("monitor") == FID_KEY and not evaluator.given:
+        schema.fail(
+            "callbacks.checkpoint.monitor",
+            FID_KEY,
+            "val/fid needs the text-to-motion evaluator: set evaluator.dir=<its checkpoints/ folder>",
+        )
     _check_data(data, cfg)
 
 

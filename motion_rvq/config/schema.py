@@ -190,15 +190,49 @@ class CallbacksConfig(Checked):
 
 
 _BOOL = {"check": that(lambda value: value in (None, True, False), "expected true or false")}
+_PATH = {
+    "check": that(lambda value: isinstance(value, str) and value != "", "expected a path", optional=True)
+}
+
+
+@dataclass
+class EvaluatorConfig(Checked):
+    """The user's downloaded text-to-motion evaluator (FID and Diversity; `motion_rvq.evaluator`):
+    `dir` is its checkpoints/ folder (holding t2m/ and kit/), or the three files are given. Training
+    reports val/fid every `every_n_val` validations when one is given."""
+
+    section = "evaluator"
+    dir: Any = field(default=None, metadata=_PATH)
+    checkpoint: Any = field(default=None, metadata=_PATH)
+    mean_path: Any = field(default=None, metadata=_PATH)
+    std_path: Any = field(default=None, metadata=_PATH)
+    dataset: Any = field(default="auto", metadata={"check": _one_of("auto", "t2m", "kit")})
+    trust_checkpoint: Any = field(default=False, metadata=_BOOL)
+    every_n_val: Any = field(default=1, metadata={"check": at_least(1)})
+
+    @property
+    def given(self) -> bool:
+        return any(v is not None for v in (self.dir, self.checkpoint, self.mean_path, self.std_path))
+
+
 _TOP = {"seed": {"check": at_least(0)}, "resume_fallback": _BOOL, "eval_train_split": _BOOL}
-_KEYS = "model data loss optim trainer logger callbacks paths seed ckpt_path resume resume_fallback eval_train_split"
+_KEYS = (
+    "model data loss optim trainer logger callbacks evaluator paths seed ckpt_path resume resume_fallback "
+    "eval_train_split"
+)
 # The top level of conf/train.yaml (its values are there; the groups are checked on their own).
 TrainConfig = make_dataclass(
     "TrainConfig", [(k, Any, field(metadata=_TOP.get(k))) for k in _KEYS.split()], bases=(Checked,)
 )
 
 
-for _schema in (ModelConfig, LossConfig, OptimConfig, CallbacksConfig):  # open nodes: struct off
+for _schema in (
+    ModelConfig,
+    LossConfig,
+    OptimConfig,
+    CallbacksConfig,
+    EvaluatorConfig,
+):  # open nodes: struct off
     ConfigStore.instance().store(
         group="schema", name=_schema.section, node=OmegaConf.structured(_schema, flags={"struct": False})
     )

@@ -49,6 +49,7 @@ class Skeleton:
     whose contacts are features, left pair first in the feature vector. leg_bones: the two
     joints whose bone lengths sum to the leg length used when retargeting. feet_threshold: the
     dataset's squared per-frame displacement below which a foot joint is in contact.
+    mm_per_unit: millimetres per unit of the dataset's positions (1000: metres; 1: millimetres).
     """
 
     name: str
@@ -61,6 +62,7 @@ class Skeleton:
     leg_bones: tuple[int, int]
     mirror_pairs: tuple[tuple[int, int], ...]
     feet_threshold: float
+    mm_per_unit: float
 
     def __post_init__(self) -> None:
         num_joints = len(self.joint_names)
@@ -164,6 +166,7 @@ SMPL22_SKELETON = Skeleton(
     leg_bones=(5, 8),
     mirror_pairs=((1, 2), (4, 5), (7, 8), (10, 11), (13, 14), (16, 17), (18, 19), (20, 21)),
     feet_threshold=0.002,
+    mm_per_unit=1000.0,  # HumanML3D positions are in metres
 )
 
 KIT21_SKELETON = Skeleton(
@@ -183,6 +186,7 @@ KIT21_SKELETON = Skeleton(
     leg_bones=(17, 18),
     mirror_pairs=((5, 8), (6, 9), (7, 10), (11, 16), (12, 17), (13, 18), (14, 19), (15, 20)),
     feet_threshold=0.05,  # KIT-ML positions are in millimetres
+    mm_per_unit=1.0,
 )
 
 SKELETONS: dict[str, Skeleton] = {s.name: s for s in (SMPL22_SKELETON, KIT21_SKELETON)}

@@ -267,9 +267,23 @@ def saved_step(path: Path) -> int:
     return checkpoint_step(load_checkpoint(path)) if path.is_file() else 0
 
 
+class BestCheckpoint(L.pytorch.callbacks.ModelCheckpoint):
+    """ModelCheckpoint that passes over a validation that did not log its monitor (val/fid, logged
+    every evaluator.every_n_val validations) instead of failing the run."""
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if self.monitor is None or self.monitor in trainer.callback_metrics:
+            super().on_validation_end(trainer, pl_module)
+
+    @property
+    def state_key(self) -> str:
+        """ModelCheckpoint's own key, so that checkpoints written before this class resume alike."""
+        return "ModelCheckpoint" + super().state_key[len(type(self).__qualname__) :]
+
+
 def best_checkpoint(run_dir: Path, monitor: str) -> L.pytorch.callbacks.ModelCheckpoint:
-    """The best checkpoint by `monitor` (lower is better), chosen after each validation."""
-    return L.pytorch.callbacks.ModelCheckpoint(
+    """The best checkpoint by `monitor` (lower is better), chosen after each validation that logs it."""
+    return BestCheckpoint(
         dirpath=str(run_dir / CHECKPOINT_DIR),
         filename=BEST_CKPT,
         auto_insert_metric_name=False,

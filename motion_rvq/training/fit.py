@@ -14,6 +14,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from motion_rvq.atomic import save_json_atomic
 from motion_rvq.config.checks import validate_config
+from motion_rvq.config.schema import EvaluatorConfig, build
+from motion_rvq.evaluator import evaluator_files, load_evaluator
 from motion_rvq.inference import load_tokenizer, resolve_device
 from motion_rvq.metrics import bits_per_second
 from motion_rvq.protocol import first_crops, read_eval_split, run_protocol
@@ -43,6 +45,19 @@ from motion_rvq.training.module import RVQVAEModule
 
 METRICS_FILE = "metrics.json"
 TRAIN_SPLIT_KEY = "train_split/mpjpe_mm"
+
+
+def validation_evaluator(cfg: DictConfig, feature_dim: int) -> Any:
+    """The user's text-to-motion evaluator for val/fid (`cfg.evaluator`), or None when none is set."""
+    node = cfg.get("evaluator")
+    settings = build(EvaluatorConfig, {} if node is None else OmegaConf.to_container(node, resolve=True))
+    if not settings.given:
+        return None
+    files = evaluator_files(
+        settings.dir, settings.checkpoint, settings.mean_path, settings.std_path, str(settings.dataset),
+        feature_dim=feature_dim,
+    )  # fmt: skip
+    return load_evaluator(files, "cpu", bool(settings.trust_checkpoint))
 
 
 def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
@@ -79,6 +94,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             data=OmegaConf.to_container(cfg.data, resolve=True),  # so eval and tokenize find it
             data_name=data_choice(cfg),
             num_examples=int(cfg.callbacks.num_render_motions),
+            evaluator=validation_evaluator(cfg, int(datamodule.feature_dim)),
+            fid_every_n_val=int(OmegaConf.select(cfg, "evaluator.every_n_val", default=1)),
         )
         resumed_step = None
         if ckpt_path:

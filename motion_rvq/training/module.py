@@ -15,8 +15,17 @@ import torch
 from torch import Tensor
 
 from motion_rvq.config.schema import LossConfig, ModelConfig, OptimConfig, build, compile_backend
+from motion_rvq.evaluator import EMBED_DIM
+from motion_rvq.fid import FID_KEY, embedding_sums, frechet_distance, stats_from_sums
 from motion_rvq.losses import compute_rvq_loss, weighted_loss
-from motion_rvq.metrics import MPJPE, frames_mask, protocol_lengths, update_by_depth
+from motion_rvq.metrics import (
+    MPJPE,
+    frames_mask,
+    joint_errors,
+    protocol_lengths,
+    update_by_depth,
+    update_joint_errors,
+)
 from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import code_perplexity, code_usage
 
@@ -61,6 +70,9 @@ def warmup_then(
     raise ValueError(f"optim.schedule={schedule!r}: expected one of constant, cosine, step")
 
 
+EVAL_MAX_LENGTH = 196  # the evaluator's longest motion (its max_motion_length)
+
+
 class RVQVAEModule(L.LightningModule):
     """Trains an `RVQVAE` on batches of the contract: motion (B, N, D), mask (B, N), length (B,).
 
@@ -91,12 +103,17 @@ class RVQVAEModule(L.LightningModule):
         data: dict[str, Any] | None = None,
         data_name: str | None = None,
         num_examples: int = 4,
+        evaluator: Any = None,
+        fid_every_n_val: int = 1,
     ) -> None:
         super().__init__()
         model = dict(model)  # the saved model config builds an RVQVAE as it is: no `compile` in it
         compile = compile_backend(model.pop("compile", compile))
-        # the same checkpoint with compile on or off, and whatever is drawn in TensorBoard
-        self.save_hyperparameters(ignore=["mean", "std", "compile", "num_examples"])
+        # the same checkpoint with compile on or off, and whatever is drawn in TensorBoard; the
+        # evaluator is the user's measuring instrument, never part of a checkpoint
+        self.save_hyperparameters(
+            ignore=["mean", "std", "compile", "num_examples", "evaluator", "fid_every_n_val"]
+        )
         self.model = RVQVAE(**model)
         self.compile_backend = compile
         dim = feature_dim or self.model.input_dim
@@ -110,9 +127,16 @@ class RVQVAEModule(L.LightningModule):
         self.val_histograms: dict[str, Tensor] = {}
         self.val_examples: tuple | None = None  # (motion, recon, lengths, names) of the first val motions
         self.num_examples = int(num_examples)  # callbacks.num_render_motions: drawn after each validation
-        self.val_mpjpe = MPJPE()
-        self.val_mpjpe_by_depth = torch.nn.ModuleList(MPJPE() for _ in range(self.model.num_quantizers))
+        # val/<key>: MPJPE, PA-MPJPE (per sequence, per frame) and the acceleration error, in mm
+        self.val_errors = torch.nn.ModuleDict(joint_errors(dim))
+        self.val_mpjpe_by_depth = torch.nn.ModuleList(MPJPE(dim) for _ in range(self.model.num_quantizers))
         self.last_validated_step: int | None = None
+        # val/fid: a T2MEvaluator (motion_rvq.evaluator) held in a tuple, so that it stays out of the
+        # state_dict and of DDP; FID every `fid_every_n_val` validations (counted in checkpoints)
+        self._evaluator = () if evaluator is None else (evaluator,)
+        self.fid_every_n_val = int(fid_every_n_val)
+        self.validations = 0
+        self._fid_now = False
 
     def configure_model(self) -> None:
         """Compile encoder and decoder in place, once, in each process (after a spawn too)."""
@@ -184,8 +208,12 @@ class RVQVAEModule(L.LightningModule):
 
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
+        sanity = self._trainer is not None and self.trainer.sanity_checking
+        self._fid_now = bool(self._evaluator) and not sanity and self.validations % self.fid_every_n_val == 0
+        if self._fid_now:
+            self._evaluator[0].to(self.device)
         self._val = self._zero_sums()
-        for metric in (self.val_mpjpe, *self.val_mpjpe_by_depth):
+        for metric in (*self.val_errors.values(), *self.val_mpjpe_by_depth):
             metric.reset()
 
     def _zero_sums(self) -> dict[str, Tensor]:
@@ -196,7 +224,45 @@ class RVQVAEModule(L.LightningModule):
         sums = dict.fromkeys(keys, zero)
         codes = torch.zeros(self.model.quantizer.num_embeddings, dtype=torch.float64, device=self.device)
         sums |= {f"counts_q{i}": codes for i in range(self.model.num_quantizers)}
+        if self._fid_now:  # the sufficient statistics of the embeddings: FID of the whole split
+            dim = EMBED_DIM
+            sums["fid_n"] = zero
+            for part in ("truth", "recon"):
+                sums[f"fid_{part}_s1"] = torch.zeros(dim, dtype=torch.float64, device=self.device)
+                sums[f"fid_{part}_s2"] = torch.zeros(dim, dim, dtype=torch.float64, device=self.device)
         return sums
+
+    def _accumulate_fid(self, motion: Tensor, recon: Tensor, lengths: Tensor) -> None:
+        """The evaluator's embeddings of a batch's ground truth and reconstruction (each in the
+        evaluator's normalisation, zero-padded to 196 frames as the evaluation loaders pad, each
+        crop reconstructed alone as T2M-GPT does, lengths capped at the evaluator's 196 frames)."""
+        evaluator = self._evaluator[0]
+        lengths = lengths.clamp(max=EVAL_MAX_LENGTH)
+        frames = max(EVAL_MAX_LENGTH, motion.shape[1])  # zero frames past each motion, as the loaders pad
+        real = frames_mask(lengths, frames)[..., None]
+        with torch.autocast(device_type=motion.device.type, enabled=False):
+            for part, x in (("truth", motion), ("recon", recon)):
+                raw = (
+                    torch.nn.functional.pad(x.float(), (0, 0, 0, frames - x.shape[1])) * self.std + self.mean
+                )
+                s1, s2 = embedding_sums(evaluator.embed(evaluator.normalize(raw) * real, lengths))
+                self._accumulate(f"fid_{part}_s1", s1)
+                self._accumulate(f"fid_{part}_s2", s2)
+        self._accumulate("fid_n", torch.tensor(float(len(lengths)), device=self.device))
+
+    def _fid(self, totals: dict[str, Tensor]) -> Tensor | None:
+        n = int(totals["fid_n"])
+        if n < 2:
+            return None
+        truth = stats_from_sums(n, totals["fid_truth_s1"].cpu(), totals["fid_truth_s2"].cpu())
+        recon = stats_from_sums(n, totals["fid_recon_s1"].cpu(), totals["fid_recon_s2"].cpu())
+        return torch.tensor(frechet_distance(*truth, *recon), device=self.device)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        checkpoint["fid_validations"] = self.validations
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self.validations = int(checkpoint.get("fid_validations", 0))
 
     def _accumulate(self, key: str, value: Tensor) -> None:
         self._val[key] = self._val[key] + value.detach().double()
@@ -246,7 +312,11 @@ class RVQVAEModule(L.LightningModule):
                 lengths[:k].tolist(),
                 list(batch["name"][:k]),
             )
-        self.val_mpjpe.update(recon.transpose(1, 2), motion, lengths, self.mean, self.std)
+        update_joint_errors(
+            self.val_errors.values(), recon.transpose(1, 2), motion, lengths, self.mean, self.std
+        )
+        if self._fid_now:
+            self._accumulate_fid(motion, recon.transpose(1, 2), lengths)
         for i, counts in enumerate(out.stats.counts):
             self._accumulate(f"counts_q{i}", counts)
         use_mask = None if bool(mask.all()) else mask
@@ -263,7 +333,8 @@ class RVQVAEModule(L.LightningModule):
         logs["val/loss"] = weighted_loss(
             *terms, **self.loss_weights
         )  # the objective on the whole set at once
-        logs["val/mpjpe_mm"] = self.val_mpjpe.compute()
+        for key, metric in self.val_errors.items():
+            logs[f"val/{key}"] = metric.compute()
         for k, metric in enumerate(self.val_mpjpe_by_depth, start=1):
             logs[f"val/mpjpe_mm_depth{k}"] = metric.compute()
         histograms = {}
@@ -273,6 +344,12 @@ class RVQVAEModule(L.LightningModule):
             logs[f"val/usage_q{i}"] = code_usage(counts)
             logs[f"val/dead_codes_q{i}"] = (counts == 0).sum().double()
             histograms[f"val/code_usage_q{i}"] = counts
+        if self._fid_now:
+            fid = self._fid(totals)
+            if fid is not None:
+                logs[FID_KEY] = fid
+        if not (self._trainer is not None and self.trainer.sanity_checking):
+            self.validations += 1
         logs[LOG_STEP] = torch.tensor(float(self.global_step), device=self.device)
         # already summed over ranks above: the sync only averages equal values (and keeps Lightning quiet)
         self.log_dict({k: v.float() for k, v in logs.items()}, on_step=False, on_epoch=True, sync_dist=True)
