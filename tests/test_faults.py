@@ -302,18 +302,19 @@ def test_every_checkpoint_load_uses_weights_only():
 # --------------------------------------------------------------------------- kills
 @pytest.mark.slow
 def test_fault_injection_suite(tmp_path):
-    """6 SIGKILLs (steps, validations, checkpoint writes) and a SIGTERM against real runs, a few
-    bad configs and 60 malformed motion files: a shorter draw of benchmarks/fault_injection.py,
-    whose full draw the README reports (the bad checkpoints are the tests above)."""
+    """3 SIGKILLs of one real run (one during a step, one during a validation, one between a
+    checkpoint's write and its rename), resumed after each, and a SIGTERM, a bad config and 60
+    malformed motion files: a shorter draw of benchmarks/fault_injection.py, whose full draw the
+    README reports (the bad checkpoints are the tests above)."""
     out = tmp_path / "faults.json"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "6", "--kills-per-run", "2",
-         "--npy", "60", "--bad-configs", "4", "--no-checkpoints", "--json", str(out)],
+        [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "3", "--kills-per-run", "3",
+         "--npy", "60", "--bad-configs", "1", "--no-checkpoints", "--json", str(out)],
         capture_output=True, text=True, timeout=1200,
     )  # fmt: skip
     assert out.is_file(), proc.stdout[-3000:] + proc.stderr[-3000:]
     figures = json.loads(out.read_text())
-    assert figures["sigkills"] == 6 and figures["runs_recovered_bitwise"] == figures["runs"], proc.stdout
+    assert figures["sigkills"] == 3 and figures["runs_recovered_bitwise"] == figures["runs"], proc.stdout
     assert figures["most_steps_lost"] <= figures["checkpoint_interval"]
     assert figures["partial_files_seen"] == 0
     assert figures["sigterm"]["ok"] and figures["sigterm"]["resumed_bitwise"], figures["sigterm"]

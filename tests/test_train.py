@@ -121,10 +121,16 @@ def assert_same_run(a: Path, b: Path) -> None:
     }
 
 
+@pytest.fixture(scope="module")
+def straight_run(train) -> Path:
+    """An uninterrupted tiny run of 24 steps, the reference of the resumed ones."""
+    return train(steps=24).run_dir
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("first_steps", [16, 10])  # the end of an epoch (4 batches each) and mid-epoch
-def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, first_steps):
-    straight = train(steps=24).run_dir
+def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, straight_run, first_steps):
+    straight = straight_run
     first = train(steps=first_steps).run_dir
     resumed = train(f"ckpt_path={first / 'checkpoints' / 'last.ckpt'}", steps=24).run_dir
     assert_same_run(straight, resumed)
