@@ -4,11 +4,13 @@ Statistics: the mean and the unbiased (N - 1) covariance of the (N, d) embedding
 Validation gathers no embeddings: each rank adds up `embedding_sums` per batch, the sums are
 all-reduced, and `stats_from_sums` turns them into the same statistics.
 
-FID = |mu1 - mu2|^2 + Tr S1 + Tr S2 - 2 Tr sqrtm(S1 S2). A root with non-finite entries is
-computed again from (S1 + eps I)(S2 + eps I); a complex root is accepted (its real part) only
-when every diagonal imaginary part is within `IMAGINARY_ATOL` of 0. scipy's `sqrtm` is called
-without `disp` (deprecated in scipy 1.16, removed in 1.18), and scipy >= 1.13 is required:
-1.11.2-1.12 return roots with large spurious imaginary parts.
+FID = |mu1 - mu2|^2 + Tr S1 + Tr S2 - 2 Tr sqrtm(S1 S2). The literature takes the trace from
+scipy's `sqrtm` of the (non-symmetric) product; here it is the sum of the square roots of the
+eigenvalues of R S2 R, R = S1^(1/2): S1 S2 = R (R S2) and R S2 R = (R S2) R have the same
+eigenvalues (AB and BA), and R S2 R is symmetric positive semi-definite: two `eigh`s, no complex roots, the same
+value to rounding where scipy's root is well defined, and a finite one where the covariances are
+rank-deficient (fewer embeddings than dimensions), where scipy's gives spurious imaginary parts.
+It also needs no scipy: installed, scipy would be imported by torchmetrics at every command's start.
 
 Diversity: the mean Euclidean distance over `DIVERSITY_PAIRS` pairs (`DIVERSITY_PAIRS_SMALL`
 for N <= `DIVERSITY_PAIRS`), each side drawn without replacement, paired position by position.
@@ -19,7 +21,6 @@ Non-finite embeddings are an error that says how many rows are bad: FID never tu
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -28,7 +29,6 @@ from torch import Tensor
 
 DIVERSITY_PAIRS = 300
 DIVERSITY_PAIRS_SMALL = 100  # used when N <= DIVERSITY_PAIRS
-IMAGINARY_ATOL = 1e-3  # the largest diagonal imaginary part of sqrtm(S1 S2) taken as rounding
 CI95 = 1.96  # the normal quantile of a two-sided 95% interval
 FID_KEY = "val/fid"  # what validation logs when an evaluator is configured
 
@@ -96,22 +96,26 @@ def stats_from_sums(
     return mu, (sigma + sigma.T) / 2
 
 
-def _sqrtm(A: np.ndarray) -> np.ndarray:
-    """scipy's principal matrix square root, called without `disp`; an (array, error) pair from
-    a scipy that still returns one is unpacked."""
-    from scipy import linalg  # here, so that importing this module stays cheap
+def trace_sqrt_product(sigma1: np.ndarray, sigma2: np.ndarray) -> float:
+    """Tr sqrtm(sigma1 sigma2) of two symmetric positive semi-definite (d, d) matrices: the square
+    roots of the eigenvalues of R sigma2 R, R the symmetric root of sigma1, summed. Eigenvalues
+    within rounding of zero (below d * float64 eps * the largest) count as 0: both matrices are
+    PSD, and the square roots of rounding would add up to a bias."""
+    w, v = np.linalg.eigh((sigma1 + sigma1.T) / 2)
+    root = (v * np.sqrt(_above_rounding(w))) @ v.T
+    product = root @ sigma2 @ root
+    eigenvalues = np.linalg.eigvalsh((product + product.T) / 2)
+    return float(np.sqrt(_above_rounding(eigenvalues)).sum())
 
-    root = linalg.sqrtm(A)
-    if isinstance(root, tuple):
-        root = root[0]
-    return np.asarray(root)
+
+def _above_rounding(eigenvalues: np.ndarray) -> np.ndarray:
+    tol = len(eigenvalues) * np.finfo(np.float64).eps * float(np.abs(eigenvalues).max(initial=0.0))
+    return np.where(eigenvalues > tol, eigenvalues, 0.0)
 
 
-def frechet_distance(
-    mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray, eps: float = 1e-6
-) -> float:
+def frechet_distance(mu1: np.ndarray, sigma1: np.ndarray, mu2: np.ndarray, sigma2: np.ndarray) -> float:
     """The Fréchet distance between the Gaussians N(mu1, sigma1) and N(mu2, sigma2): means (d,),
-    covariances (d, d)."""
+    covariances (d, d), symmetric positive semi-definite."""
     mu1, mu2 = np.atleast_1d(_float64(mu1)), np.atleast_1d(_float64(mu2))
     sigma1, sigma2 = np.atleast_2d(_float64(sigma1)), np.atleast_2d(_float64(sigma2))
     d = len(mu1)
@@ -128,31 +132,8 @@ def frechet_distance(
         if not np.isfinite(x).all():
             raise ValueError(f"frechet_distance: {name} has NaN or Inf entries")
 
-    covmean = _sqrtm(sigma1 @ sigma2)
-    if not np.isfinite(covmean).all():
-        warnings.warn(
-            f"frechet_distance: sqrtm(sigma1 @ sigma2) is not finite (singular product); "
-            f"computing it again with eps = {eps:g} added to the covariances' diagonals",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        offset = eps * np.eye(d)
-        covmean = _sqrtm((sigma1 + offset) @ (sigma2 + offset))
-        if not np.isfinite(covmean).all():
-            raise ValueError(
-                f"frechet_distance: sqrtm of the covariances' product is not finite, even with eps = {eps:g}"
-            )
-    if np.iscomplexobj(covmean):
-        imaginary = float(np.abs(np.diagonal(covmean).imag).max())
-        if imaginary > IMAGINARY_ATOL:
-            raise ValueError(
-                f"frechet_distance: Imaginary component {imaginary:.3g} in sqrtm(sigma1 @ sigma2) "
-                f"(more than {IMAGINARY_ATOL:g}): the covariances are degenerate or not positive "
-                "semi-definite (too few or repeated embeddings, fewer embeddings than dimensions)"
-            )
-        covmean = covmean.real
     diff = mu1 - mu2
-    return float(diff @ diff + np.trace(sigma1) + np.trace(sigma2) - 2 * np.trace(covmean))
+    return float(diff @ diff + np.trace(sigma1) + np.trace(sigma2) - 2 * trace_sqrt_product(sigma1, sigma2))
 
 
 def fid(E1: np.ndarray, E2: np.ndarray) -> float:

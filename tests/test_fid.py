@@ -8,7 +8,6 @@ import math
 
 import numpy as np
 import pytest
-import scipy.linalg
 import torch
 
 from motion_rvq.fid import (
@@ -19,6 +18,7 @@ from motion_rvq.fid import (
     frechet_distance,
     interval95,
     stats_from_sums,
+    trace_sqrt_product,
 )
 
 
@@ -127,8 +127,8 @@ def test_fid_matches_an_independent_trace_and_is_symmetric():
     assert fid(E2, E1) == pytest.approx(value, rel=1e-9)
 
 
-def test_fid_with_fewer_embeddings_than_dims_takes_the_real_part():
-    """S1 S2 is singular: scipy's root has imaginary parts far below the tolerance."""
+def test_fid_with_fewer_embeddings_than_dims_is_finite_and_exact():
+    """Rank-deficient covariances (N < d), where a general matrix root of S1 S2 is ill-defined."""
     rng = np.random.default_rng(3)
     E1, E2 = rng.normal(size=(40, 64)), rng.normal(size=(40, 64)) + 0.5
     assert fid(E1, E2) == pytest.approx(reference_fid(E1, E2), rel=1e-6)
@@ -161,56 +161,25 @@ def test_fid_grows_with_the_noise_added_to_one_set():
     assert all(a < b for a, b in itertools.pairwise(values)), values
 
 
-@pytest.mark.filterwarnings("ignore::scipy.linalg.LinAlgWarning")
-def test_a_non_finite_root_is_computed_again_with_eps_on_the_diagonals():
-    """S1 S2 = [[0, 0], [c, 0]] is nilpotent and has no square root; with eps on the diagonals
-    the product has two distinct positive eigenvalues."""
-    c, eps = 1e-4, 1e-6
-    S1, S2 = np.array([[0.0, c], [c, 1.0]]), np.diag([1.0, 0.0])
-    assert not np.isfinite(scipy.linalg.sqrtm(S1 @ S2)).all()
-    offset = eps * np.eye(2)
-    root_trace = np.sqrt(np.linalg.eigvals((S1 + offset) @ (S2 + offset))).sum()
-    with pytest.warns(RuntimeWarning, match="computing it again with eps = 1e-06"):
-        value = frechet_distance(np.zeros(2), S1, np.ones(2), S2, eps=eps)
-    assert value == pytest.approx(2 + np.trace(S1) + np.trace(S2) - 2 * root_trace, rel=1e-12)
-    with (
-        pytest.warns(RuntimeWarning, match="not finite"),
-        pytest.raises(ValueError, match="not finite, even with eps = 0"),
-    ):
-        frechet_distance(np.zeros(2), np.array([[0.0, 1.0], [0.0, 0.0]]), np.zeros(2), np.eye(2), eps=0.0)
+def test_the_trace_of_the_root_is_finite_and_exact_for_singular_and_degenerate_covariances():
+    """Singular covariances, where a general matrix root of S1 S2 is ill-defined: S1 = v v^T with
+    v = (c, 1) and S2 = diag(1, 0) give S1 S2 the eigenvalues c^2 and 0; rank-1 pairs in closed form."""
+    c = 1e-4
+    S1, S2 = np.array([[c * c, c], [c, 1.0]]), np.diag([1.0, 0.0])
+    assert trace_sqrt_product(S1, S2) == pytest.approx(c, rel=1e-9)  # R S2 R has the one eigenvalue c^2
+    u, v = np.array([1.0, 2.0, 2.0]) / 3, np.array([0.0, 0.6, 0.8])
+    value = trace_sqrt_product(4 * np.outer(u, u), 9 * np.outer(v, v))
+    assert value == pytest.approx(6 * abs(u @ v), rel=1e-9)  # sqrt(4 * 9 * (u.v)^2)
+    assert trace_sqrt_product(np.zeros((3, 3)), np.eye(3)) == 0.0
 
 
-def test_a_complex_root_is_an_error_unless_its_diagonal_imaginary_part_is_tiny():
-    """A negative eigenvalue -v of S1 S2 gives a root with sqrt(v) i on its diagonal."""
-    with pytest.raises(ValueError, match=r"Imaginary component 1 in sqrtm\(sigma1 @ sigma2\)"):
-        frechet_distance(np.zeros(2), np.diag([1.0, -1.0]), np.zeros(2), np.eye(2))
-    # -1e-8 -> 1e-4 i, within the tolerance: the real part of the root, diag(1, 0), is taken.
-    value = frechet_distance(np.zeros(2), np.diag([1.0, -1e-8]), np.zeros(2), np.eye(2))
-    assert value == pytest.approx((1 - 1e-8) + 2 - 2 * 1.0, rel=1e-12)
-
-
-def test_sqrtm_is_called_without_disp(monkeypatch):
-    """A spy that records the call and returns scipy's real result."""
-    calls = []
-    real_sqrtm = scipy.linalg.sqrtm
-
-    def spy(*args, **kwargs):
-        calls.append((len(args), kwargs))
-        return real_sqrtm(*args, **kwargs)
-
-    monkeypatch.setattr(scipy.linalg, "sqrtm", spy)
-    S = np.diag([1.0, 4.0])
-    assert frechet_distance(np.zeros(2), S, np.zeros(2), S) == pytest.approx(0.0, abs=1e-12)
-    assert calls == [(1, {})]
-
-
-def test_an_array_and_error_pair_from_sqrtm_is_unpacked(monkeypatch):
-    """The scipy pinned here never returns the (root, error) pair without disp, so this one test
-    patches sqrtm's return value into that older shape."""
-    real_sqrtm = scipy.linalg.sqrtm
-    monkeypatch.setattr(scipy.linalg, "sqrtm", lambda A: (real_sqrtm(A), 0.0))
-    value = frechet_distance(np.zeros(2), np.diag([1.0, 4.0]), np.zeros(2), np.diag([4.0, 1.0]))
-    assert value == pytest.approx(2.0, rel=1e-12)
+def test_the_trace_of_the_root_equals_the_eigenvalues_of_the_product():
+    rng = np.random.default_rng(7)
+    A, B = rng.normal(size=(20, 20)), rng.normal(size=(20, 8))
+    S1, S2 = A @ A.T, B @ B.T  # S2 of rank 8
+    expected = np.sqrt(np.clip(np.linalg.eigvals(S1 @ S2).real, 0, None)).sum()
+    assert trace_sqrt_product(S1, S2) == pytest.approx(expected, rel=1e-8)
+    assert trace_sqrt_product(S2, S1) == pytest.approx(expected, rel=1e-8)
 
 
 def test_frechet_distance_rejects_mismatched_shapes():

@@ -1,5 +1,5 @@
 """The joint errors of motion_rvq.metrics: MPJPE, PA-MPJPE per sequence and per frame and the
-acceleration error, against closed forms and scipy's Kabsch fit; masking, additivity across
+acceleration error, against closed forms and a numpy Kabsch fit; masking, additivity across
 batches, and the units (HumanML3D's metres, KIT-ML's millimetres) through eval and validation."""
 
 from __future__ import annotations
@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from scipy.spatial.transform import Rotation
 
 from motion_rvq.metrics import (
     JOINT_ERRORS,
@@ -67,6 +66,14 @@ def test_similarity_transform_recovers_a_known_similarity_also_among_zero_weight
         torch.testing.assert_close(got, want, rtol=0, atol=1e-11)
 
 
+def kabsch(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The proper rotation R minimising |R x_i - y_i| over centred point sets (P, 3), by numpy's SVD
+    of the cross-covariance with the reflection fix (Kabsch 1976)."""
+    u, _, vt = np.linalg.svd(y.T @ x)
+    fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    return u @ fix @ vt
+
+
 def test_a_mirror_image_is_fitted_with_a_proper_rotation_the_same_as_kabsch():
     g = torch.Generator().manual_seed(2)
     source = torch.randn(40, 3, generator=g, dtype=torch.float64) * torch.tensor([3.0, 1.0, 0.3])
@@ -75,8 +82,7 @@ def test_a_mirror_image_is_fitted_with_a_proper_rotation_the_same_as_kabsch():
     assert float(torch.linalg.det(rotation)) == pytest.approx(1.0, abs=1e-12)
     torch.testing.assert_close(rotation @ rotation.T, torch.eye(3, dtype=torch.float64), rtol=0, atol=1e-12)
     xc, yc = (source - source.mean(0)).numpy(), (target - target.mean(0)).numpy()
-    kabsch, _ = Rotation.align_vectors(yc, xc)
-    np.testing.assert_allclose(rotation.numpy(), kabsch.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(rotation.numpy(), kabsch(xc, yc), atol=1e-9)
     assert float((align_similarity(source, target) - target).norm(dim=-1).mean()) > 0.1
 
 
@@ -236,13 +242,12 @@ def test_the_unit_follows_the_feature_layout():
 
 # --------------------------------------------------------------------------- units through eval and validation
 def reference_errors(recon: list[np.ndarray], true: list[np.ndarray]) -> dict[str, float]:
-    """The four errors in the joints' own unit, per motion in numpy, PA by scipy's Kabsch fit."""
+    """The four errors in the joints' own unit, per motion in numpy, PA by a numpy Kabsch fit."""
     from motion_rvq.features import recover_joints
 
     def pa(x: np.ndarray, y: np.ndarray) -> np.ndarray:  # (P, 3) each -> per-point error after the fit
         xc, yc = x - x.mean(0), y - y.mean(0)
-        rotation, _ = Rotation.align_vectors(yc, xc)
-        turned = xc @ rotation.as_matrix().T
+        turned = xc @ kabsch(xc, yc).T
         scale = (yc * turned).sum() / (xc * xc).sum()
         return np.linalg.norm(scale * turned - yc, axis=-1)
 
