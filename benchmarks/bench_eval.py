@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import tempfile
 import time
 from collections import defaultdict
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
 
 from motion_rvq import protocol
 from motion_rvq.evaluator import evaluator_files, load_evaluator, write_random_evaluator_dir
@@ -33,16 +33,6 @@ from motion_rvq.inference import Tokenizer
 from motion_rvq.model import RVQVAE
 
 DIM = 263
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 class Timers:

@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
 from torch import Tensor
 
 from motion_rvq.evaluator import (
@@ -41,16 +41,6 @@ from motion_rvq.evaluator import (
 BATCHES = (32, 128, 512)
 CHUNKS = (32, 64, 128, 256, 512)
 MIN_FRAMES, MAX_FRAMES = 40, 196
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def recurrence_states(

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shutil
 import tempfile
 import time
@@ -32,6 +31,7 @@ from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
 
 from datamodules.bvh import BVH, forward_kinematics, read_bvh, write_bvh
 from datamodules.mocap import ReadOptions, read_source
@@ -44,16 +44,6 @@ CENTIMETRES = 100.0  # REST_OFFSETS are metres; most BVH files are in centimetre
 ORDERS = ["ZYX"] + ["ZXY"] * (
     SMPL22_SKELETON.num_joints - 1
 )  # root as CMU and LAFAN1 write it, joints as Mixamo
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def smooth_motion(rng: np.random.Generator, frames: int) -> tuple[np.ndarray, np.ndarray]:

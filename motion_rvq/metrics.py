@@ -253,7 +253,8 @@ def update_by_depth(
     """The rate-distortion curve: `motion` (B, N, D) decoded from the tokens of its first k
     layers into `metrics[k - 1]`, for every k. Returns the tokens (one (B, n) per layer)."""
     tokens = model.encode_to_tokens(motion.transpose(1, 2), mask)
+    truth = features_to_joints(motion, mean, std)  # once, for every depth
     for k, metric in enumerate(metrics, start=1):
-        recon = model.decode_from_tokens(tokens[:k])[..., : motion.shape[1]]
-        metric.update(recon.transpose(1, 2), motion, lengths, mean, std)
+        recon = model.decode_from_tokens(tokens[:k])[..., : motion.shape[1]].transpose(1, 2)
+        metric.update(recon, motion, lengths, mean, std, joints=(features_to_joints(recon, mean, std), truth))
     return tokens

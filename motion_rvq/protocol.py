@@ -34,6 +34,7 @@ import torch
 
 from datamodules.dataset import motion_path
 from datamodules.npy import read_motion
+from motion_rvq.evaluator import EMBED_DIM
 from motion_rvq.features.layout import layout_for_dim
 from motion_rvq.fid import DIVERSITY_PAIRS_SMALL as DIVERSITY_MIN
 from motion_rvq.fid import diversity, fid, interval95
@@ -159,7 +160,7 @@ def run_protocol(
         recon = recon.transpose(1, 2)
         update_joint_errors(errors.values(), recon, x, lengths, mean, std)
         if embeddings is not None:
-            embeddings.add(x * std + mean, recon * std + mean, mask, lengths, whole=pad_to is not None)
+            embeddings.add(x * std + mean, recon * std + mean, lengths, whole=pad_to is not None)
         if not details:
             continue
         tokens = update_by_depth(by_depth, model, x, use_mask, lengths, mean, std)
@@ -197,23 +198,21 @@ class _Embeddings:
         self.pending: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
         self.done: tuple[list[torch.Tensor], list[torch.Tensor]] = ([], [])
 
-    def add(
-        self, truth: torch.Tensor, recon: torch.Tensor, mask: torch.Tensor, lengths: torch.Tensor, whole: bool
-    ) -> None:
-        """Raw (B, N, D) features -> the evaluator's space. Ground truth is zero past each length;
-        the reconstruction too unless `whole` (MoMask: the decoder's output on the padding stays)."""
+    def add(self, truth: torch.Tensor, recon: torch.Tensor, lengths: torch.Tensor, whole: bool) -> None:
+        """Raw (B, N, D) features -> the evaluator's input (`T2MEvaluator.inputs`). Ground truth is
+        zero past each length; the reconstruction too unless `whole` (MoMask: the decoder's output
+        on the padding stays)."""
         ev = self.evaluator
-        keep = mask[..., None]
-        truth_e = ev.normalize(truth) * keep
-        recon_e = ev.normalize(recon) if whole else ev.normalize(recon) * keep
-        self.pending.append((truth_e, recon_e, lengths))
+        self.pending.append(
+            (ev.inputs(truth, lengths, self.frames), ev.inputs(recon, lengths, self.frames, whole), lengths)
+        )
         if sum(len(p[2]) for p in self.pending) >= self.bulk:
             self._flush()
 
     def _flush(self) -> None:
         if not self.pending:
             return
-        n = max(self.frames, *(p[0].shape[1] for p in self.pending))
+        n = max(p[0].shape[1] for p in self.pending)
         pad = lambda t: torch.nn.functional.pad(t, (0, 0, 0, n - t.shape[1]))  # noqa: E731
         lengths = torch.cat([p[2] for p in self.pending])
         for i in range(2):
@@ -223,7 +222,7 @@ class _Embeddings:
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:
         self._flush()
-        return tuple(torch.cat(d).double().numpy() if d else np.zeros((0, 512)) for d in self.done)  # type: ignore[return-value]
+        return tuple(torch.cat(d).double().numpy() if d else np.zeros((0, EMBED_DIM)) for d in self.done)  # type: ignore[return-value]
 
 
 def _drop_last(order: np.ndarray, batch_size: int) -> np.ndarray:

@@ -25,16 +25,20 @@ from motion_rvq.config.schema import ConfigError
 from motion_rvq.runs.ddp import child_job, launched_as_rank_zero
 from motion_rvq.runs.lock import RunDirLocked, RunLock
 from motion_rvq.runs.resume import RunDirConflict, resume_config, save_run_config, sweep_job_state
-from motion_rvq.training.callbacks import write_metrics
 from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
     CheckpointError,
     NoSpaceLeft,
     last_checkpoint,
-    no_space_left,
     pick_resume_checkpoint,
 )
-from motion_rvq.training.fit import METRICS_FILE, TRAIN_SPLIT_KEY, add_final_figures, run_training
+from motion_rvq.training.fit import (
+    METRICS_FILE,
+    TRAIN_SPLIT_KEY,
+    add_final_figures,
+    record_failure,
+    run_training,
+)
 
 
 def _duration(seconds: float) -> str:
@@ -125,17 +129,8 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
     except Exception as e:
-        full = no_space_left(e, run_dir)
-        try:
-            if not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError):
-                reason = full if full is not None else e
-                write_metrics(
-                    run_dir / METRICS_FILE, "failed", 0, {}, error=f"{type(reason).__name__}: {reason}"
-                )
-        except OSError:
-            if full is None:
-                raise
-            full = NoSpaceLeft(full.path, full.needed, unwritten=run_dir / METRICS_FILE)
+        write = not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError)
+        full = record_failure(run_dir / METRICS_FILE, e, run_dir, write=write)
         if full is not None:
             print(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", file=sys.stderr)
         else:

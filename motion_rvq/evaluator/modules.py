@@ -168,6 +168,17 @@ class T2MEvaluator(nn.Module):
         self._check_dim(raw, "raw features")
         return (raw - self.mean.to(raw.device)) / self.std.to(raw.device)
 
+    def inputs(self, raw: Tensor, lengths: Tensor, frames: int, keep_padding: bool = False) -> Tensor:
+        """Raw (B, N, D) features -> `embed`'s input (B, max(N, frames), D): the evaluator's
+        normalisation, zero past each length (or, with `keep_padding`, past N only: MoMask keeps the
+        decoder's output on the padding), zero-padded to `frames` as the evaluation loaders pad (the
+        last movement token reads 3 frames past a motion's end)."""
+        x = self.normalize(raw)
+        if not keep_padding:
+            real = torch.arange(x.shape[1], device=x.device)[None, :] < lengths.to(x.device)[:, None]
+            x = x * real[..., None]
+        return torch.nn.functional.pad(x, (0, 0, 0, max(int(frames) - x.shape[1], 0)))
+
     def denormalize(self, x: Tensor) -> Tensor:
         """The evaluator's space (..., dim_pose) -> raw features x * std + mean."""
         self._check_dim(x, "features")

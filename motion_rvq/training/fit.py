@@ -156,20 +156,31 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
-        full = no_space_left(e, run_dir)  # a full disk said as users need it: the file, the room needed
-        reason = full if full is not None else e
-        if rank_zero:
-            try:
-                write_metrics(
-                    metrics_path, "failed", step, metrics, error=f"{type(reason).__name__}: {reason}"
-                )
-            except OSError:
-                if full is None:
-                    raise
-                full = NoSpaceLeft(full.path, full.needed, unwritten=metrics_path)
+        full = record_failure(metrics_path, e, run_dir, step, metrics, write=rank_zero)
         if full is not None and full is not e:
             raise full from e
         raise
+
+
+def record_failure(
+    metrics_path: Path, error: BaseException, run_dir: Path, step: int = 0,
+    metrics: dict[str, Any] | None = None, write: bool = True,
+) -> NoSpaceLeft | None:  # fmt: skip
+    """metrics.json says "failed" with `error` (when `write`), a full disk said as users need it
+    (`no_space_left`: the file, the room needed). Returns that NoSpaceLeft (with `unwritten` set
+    when metrics.json could not be written either), or None for another error."""
+    full = no_space_left(error, run_dir)
+    reason = full if full is not None else error
+    if write:
+        try:
+            write_metrics(
+                metrics_path, "failed", step, metrics or {}, error=f"{type(reason).__name__}: {reason}"
+            )
+        except OSError:
+            if full is None:
+                raise
+            full = NoSpaceLeft(full.path, full.needed, unwritten=metrics_path)
+    return full
 
 
 def final_split_figures(cfg: DictConfig, run_dir: Path) -> dict[str, float]:

@@ -238,14 +238,11 @@ class RVQVAEModule(L.LightningModule):
         crop reconstructed alone as T2M-GPT does, lengths capped at the evaluator's 196 frames)."""
         evaluator = self._evaluator[0]
         lengths = lengths.clamp(max=EVAL_MAX_LENGTH)
-        frames = max(EVAL_MAX_LENGTH, motion.shape[1])  # zero frames past each motion, as the loaders pad
-        real = frames_mask(lengths, frames)[..., None]
         with torch.autocast(device_type=motion.device.type, enabled=False):
             for part, x in (("truth", motion), ("recon", recon)):
-                raw = (
-                    torch.nn.functional.pad(x.float(), (0, 0, 0, frames - x.shape[1])) * self.std + self.mean
-                )
-                s1, s2 = embedding_sums(evaluator.embed(evaluator.normalize(raw) * real, lengths))
+                raw = x.float() * self.std + self.mean
+                embeddings = evaluator.embed(evaluator.inputs(raw, lengths, EVAL_MAX_LENGTH), lengths)
+                s1, s2 = embedding_sums(embeddings)
                 self._accumulate(f"fid_{part}_s1", s1)
                 self._accumulate(f"fid_{part}_s2", s2)
         self._accumulate("fid_n", torch.tensor(float(len(lengths)), device=self.device))
