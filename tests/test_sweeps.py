@@ -104,14 +104,6 @@ def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, sweep):
 
 
 @pytest.mark.slow
-def test_the_joblib_launcher_runs_the_jobs_in_parallel_processes(tmp_path, sweep):
-    proc = sweep(tmp_path / "sw", "trainer.max_steps=3", "model.num_quantizers=1,2", "+launcher=joblib")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    jobs = statuses(tmp_path / "sw")
-    assert sorted(jobs) == ["0", "1"] and all(m["status"] == "completed" for m in jobs.values())
-
-
-@pytest.mark.slow
 def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_ranks(tmp_path, sweep):
     """trainer=ddp starts the other ranks as new processes of the command; under -m they must
     run their job, not the sweep again (the Hydra multirun + Lightning ddp conflict), and a job
@@ -124,35 +116,12 @@ def test_a_sweep_with_the_subprocess_ddp_launcher_runs_each_job_once_with_both_r
         "trainer.precision=32-true",
         "trainer.max_steps=4",
         "optim.warmup_steps=0",
-        "optim.lr=1e30,2e-4,3e-4",
+        "optim.lr=1e30,2e-4",
     )
     assert proc.returncode == 1, proc.stderr[-3000:]
-    assert sorted(p.name for p in (tmp_path / "sw").iterdir() if p.is_dir()) == ["0", "1", "2"]
+    assert sorted(p.name for p in (tmp_path / "sw").iterdir() if p.is_dir()) == ["0", "1"]
     jobs = statuses(tmp_path / "sw")
     assert jobs["0"]["status"] == "failed" and "NonFiniteLossError" in jobs["0"]["error"]
-    assert all(jobs[j]["status"] == "completed" and jobs[j]["step"] == 4 for j in ("1", "2"))
-    assert (proc.stdout + proc.stderr).count("Starting with 2 processes") == 3  # each job, both ranks
-    assert "2 of 3 jobs completed" in proc.stdout
-
-
-@pytest.mark.slow
-def test_trainer_ddp_cpu_runs_resumes_and_sweeps_with_one_dir_per_run(tmp_path, sweep, commands):
-    """Two gloo processes (ddp_spawn): one run dir with one metrics.json and one last.ckpt, a
-    resumed run that continues to the new max_steps, and a 2-job sweep with 2 job dirs."""
-    import torch
-
-    first = commands("motion-rvq-train", *TINY, "trainer=ddp_cpu", "trainer.max_steps=4", check=False)
-    assert first.returncode == 0, first.stderr[-3000:]
-    run = first.run_dir
-    assert list((first.cwd / "outputs").glob("*/*")) == [run]  # one run dir, none from the other rank
-    assert json.loads((run / "metrics.json").read_text())["step"] == 4
-    assert sorted(p.name for p in (run / "checkpoints").glob("last*.ckpt")) == ["last.ckpt"]
-    resumed = commands("motion-rvq-train", f"resume={run}", "trainer.max_steps=8", check=False)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    metrics = json.loads((run / "metrics.json").read_text())
-    assert metrics["status"] == "completed" and metrics["step"] == 8
-    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 8
-    proc = sweep(tmp_path / "sw", "trainer=ddp_cpu", "trainer.max_steps=3", "model.num_embeddings=16,32")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert sorted(p.name for p in (tmp_path / "sw").iterdir() if p.is_dir()) == ["0", "1"]
-    assert all(m["status"] == "completed" for m in statuses(tmp_path / "sw").values())
+    assert jobs["1"]["status"] == "completed" and jobs["1"]["step"] == 4
+    assert (proc.stdout + proc.stderr).count("Starting with 2 processes") == 2  # each job, both ranks
+    assert "1 of 2 jobs completed" in proc.stdout

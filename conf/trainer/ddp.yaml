@@ -1,4 +1,6 @@
 # Data-parallel on GPUs (NCCL). Past one node: trainer.num_nodes=N under SLURM or torchrun.
+# A rank that dies or hangs fails the run within ddp_timeout_s (a top-level key: torch's 30 min
+# here, 120 s with trainer.accelerator=cpu, where a rank that dies fails it at once).
 defaults:
   - gpu
 strategy: ddp

@@ -25,6 +25,7 @@ from motion_rvq.config.schema import ConfigError
 from motion_rvq.runs.ddp import child_job, launched_as_rank_zero
 from motion_rvq.runs.lock import RunDirLocked, RunLock
 from motion_rvq.runs.resume import RunDirConflict, resume_config, save_run_config, sweep_job_state
+from motion_rvq.runs.sweeps import as_number, read_job
 from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
     CheckpointError,
@@ -117,7 +118,7 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             state = sweep_job_state(cfg, run_dir, overrides)
             if state == "completed":
                 print(f"motion-rvq-train: {run_dir} is already completed; skipped")
-                return None
+                return monitored_value(cfg, read_job(run_dir, run_dir.name).metrics)
             if state == "unfinished":
                 cfg.resume = str(run_dir)
                 print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
@@ -129,12 +130,14 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
     except Exception as e:
-        write = not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError)
+        writer = launched_as_rank_zero()  # the other ranks of torchrun or SLURM write nothing
+        write = writer and (not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError))
         full = record_failure(run_dir / METRICS_FILE, e, run_dir, write=write)
         if full is not None:
             print(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", file=sys.stderr)
         else:
-            report_failure("motion-rvq-train", e, run_dir, traceback_log=not isinstance(e, ConfigError))
+            traceback_log = writer and not isinstance(e, ConfigError)
+            report_failure("motion-rvq-train", e, run_dir, traceback_log=traceback_log)
         if in_sweep:
             return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
         sys.exit(1)
@@ -145,9 +148,16 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             file=sys.stderr,
         )
         return None
-    print(_summary(result, run_dir, time.perf_counter() - start))
-    value = result.get("val/mpjpe_mm")
-    return value if isinstance(value, float) else None
+    if launched_as_rank_zero():
+        print(_summary(result, run_dir, time.perf_counter() - start))
+    return monitored_value(cfg, result)
+
+
+def monitored_value(cfg: DictConfig, metrics: dict[str, Any]) -> float | None:
+    """What a sweeper (a search) minimises: the final value of the monitored metric
+    (`callbacks.checkpoint.monitor`, val/mpjpe_mm by default); None when the job has none, or
+    none that is finite (a failed job returns None too)."""
+    return as_number(metrics.get(str(cfg.callbacks.checkpoint.monitor)))
 
 
 def no_space_advice(full: NoSpaceLeft, run_dir: Path) -> str:
@@ -171,12 +181,24 @@ def no_space_advice(full: NoSpaceLeft, run_dir: Path) -> str:
     return "; ".join(parts)
 
 
+# For a rank other than 0 that torchrun or SLURM started (every node runs the same command into
+# the same run directory): Hydra writes neither .hydra/ nor train.log there; rank 0 writes those.
+OTHER_RANK_HYDRA = (
+    "hydra.output_subdir=null",
+    "hydra.job_logging.root.handlers=[console]",
+    "~hydra.job_logging.handlers.file",
+)
+
+
 def cli() -> None:
     """`motion-rvq-train`: a rank started by a DDP launcher trains its job (the launching rank's
     exact config and run dir, whatever the command line says); otherwise the command line's keys
-    are checked (one line per mistake) and Hydra runs `main`."""
+    are checked (one line per mistake) and Hydra runs `main` (in a rank other than 0 that torchrun
+    or SLURM started, writing nothing into the run directory: OTHER_RANK_HYDRA)."""
     job = child_job()
     if job is None:
+        if not launched_as_rank_zero():
+            sys.argv += OTHER_RANK_HYDRA
         checked_hydra_main("motion-rvq-train", CONFIG_DIR, "train", main)
         return
     try:

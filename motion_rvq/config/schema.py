@@ -215,10 +215,15 @@ class EvaluatorConfig(Checked):
         return any(v is not None for v in (self.dir, self.checkpoint, self.mean_path, self.std_path))
 
 
-_TOP = {"seed": {"check": at_least(0)}, "resume_fallback": _BOOL, "eval_train_split": _BOOL}
+_TOP = {
+    "seed": {"check": at_least(0)},
+    "resume_fallback": _BOOL,
+    "eval_train_split": _BOOL,
+    "ddp_timeout_s": {"check": within(0.0, low_open=True, optional=True)},  # see motion_rvq.runs.ddp
+}
 _KEYS = (
     "model data loss optim trainer logger callbacks evaluator paths seed ckpt_path resume resume_fallback "
-    "eval_train_split"
+    "eval_train_split ddp_timeout_s"
 )
 # The top level of conf/train.yaml (its values are there; the groups are checked on their own).
 TrainConfig = make_dataclass(

@@ -1,11 +1,16 @@
-"""The ranks of a DDP training run that a launcher starts as new processes of motion-rvq-train."""
+"""The ranks of a DDP training run: the process-group timeout that bounds a rank's wait for the
+others, a lost rank said as users need it, and the ranks that a launcher starts as new processes
+of motion-rvq-train."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
+import re
 import subprocess
 import threading
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +20,11 @@ from omegaconf import DictConfig, OmegaConf, read_write
 # processes of this command: they read the job's exact config from it instead of the command
 # line, so under `-m` they run their one job, never the whole sweep again.
 DDP_CHILD_ENV = "MOTION_RVQ_DDP_JOB"
+
+# ddp_timeout_s=null: how long a rank waits in a collective for the others. On CPU (gloo) a lost
+# rank then stops the run in two minutes; on GPUs (NCCL) torch's own default stands (30 min),
+# which leaves room for the long first steps of compiled or large models.
+GLOO_TIMEOUT_S = 120.0
 
 
 def launched_as_rank_zero() -> bool:
@@ -33,6 +43,89 @@ def child_job() -> tuple[DictConfig, Path] | None:
     return OmegaConf.create(job["config"]), Path(job["run_dir"])
 
 
+def process_group_timeout(timeout_s: float | None, accelerator: Any) -> timedelta:
+    """The `ddp_timeout_s` setting as a timeout; None: GLOO_TIMEOUT_S where the ranks talk
+    through gloo (`accelerator` cpu, or auto without a GPU), torch's default through NCCL."""
+    if timeout_s is not None:
+        return timedelta(seconds=float(timeout_s))
+    import torch
+    from torch.distributed.constants import default_pg_timeout
+
+    gloo = accelerator == "cpu" or (accelerator in (None, "auto") and not torch.cuda.is_available())
+    return timedelta(seconds=GLOO_TIMEOUT_S) if gloo else default_pg_timeout
+
+
+def with_timeout(trainer_kwargs: dict[str, Any], timeout: timedelta) -> dict[str, Any]:
+    """Lightning Trainer arguments whose `strategy`, when it names a strategy that takes a
+    process-group timeout (ddp, ddp_spawn, ddp_fork, fsdp, ...), is that strategy built with
+    `timeout`; other arguments are returned as they are."""
+    from lightning.pytorch.strategies import StrategyRegistry
+
+    name = trainer_kwargs.get("strategy")
+    if not isinstance(name, str) or name not in StrategyRegistry:
+        return trainer_kwargs
+    entry = StrategyRegistry[name]
+    if "timeout" not in inspect.signature(entry["strategy"]).parameters:
+        return trainer_kwargs
+    return {**trainer_kwargs, "strategy": entry["strategy"](**entry["init_params"], timeout=timeout)}
+
+
+class RankLost(RuntimeError):
+    """A rank of a DDP run was lost (its process ended, hung, or its machine went away), so the
+    others could not go on."""
+
+
+# How gloo, the TCP store and NCCL say that the other end of a collective is gone or silent
+# (gloo's timeout says only "Application timeout caused pair closure").
+_COLLECTIVES = re.compile(r"gloo|nccl|c10d|ProcessGroup|pair closure", re.I)
+_GONE = re.compile(
+    r"connection (?:closed|reset) by peer|broken pipe|connection refused|failed to recv|"
+    r"socket closed|communicator was aborted",
+    re.I,
+)
+_SILENT = re.compile(r"timed out|timeout", re.I)
+
+
+def lost_rank(
+    error: BaseException, step: int, world: int, rank: int, timeout: timedelta, run_dir: Path
+) -> RankLost | None:
+    """`error` as a RankLost when it says that another rank of a `world`-rank run in `run_dir`
+    was lost at `step` (seen from `rank`): a spawned rank that ended (ddp_spawn), or a collective
+    whose peer closed the connection or did not answer within `timeout`; None for any other
+    error. The message says which rank, what was seen, and how to continue."""
+    why = _lost(error, step, world, rank, timeout) if world > 1 else None
+    if why is None:
+        return None
+    return RankLost(f"{why}; continue from the last checkpoint with: motion-rvq-train resume={run_dir}")
+
+
+def _lost(error: BaseException, step: int, world: int, rank: int, timeout: timedelta) -> str | None:
+    import torch.distributed as dist
+    import torch.multiprocessing as mp
+
+    if isinstance(error, mp.ProcessExitedException):  # seen by ddp_spawn's main process: no step
+        how = f"killed by {error.signal_name}" if error.signal_name else f"exit code {error.exit_code}"
+        return f"rank {error.error_index} of {world} ended ({how})"
+    if isinstance(error, mp.ProcessRaisedException):  # a spawned rank's own error
+        rank = error.error_index
+    text = str(error)
+    if not (isinstance(error, dist.DistError) or _COLLECTIVES.search(text)):
+        return None
+    who = f"rank {1 - rank} of 2" if world == 2 else f"another of the {world} ranks"
+    gone = _GONE.search(text)
+    if gone:
+        return (
+            f"lost {who} at step {step}: the connection to it closed ({gone.group(0).lower()}); its "
+            "process ended or its machine went away"
+        )
+    if _SILENT.search(text):
+        return (
+            f"lost {who} at step {step}: no answer within ddp_timeout_s={timeout.total_seconds():g} s "
+            "(it hung, or its machine cannot be reached)"
+        )
+    return None
+
+
 class LaunchedRanks:
     """While the block runs: the job's resolved config in DDP_CHILD_ENV, for the ranks that a
     DDP launcher starts as new processes of this command (see `child_job`).
@@ -42,6 +135,10 @@ class LaunchedRanks:
     next job of a sweep run by this process launches its own ranks instead of waiting forever
     for the last job's. And Lightning builds the ranks' command line from Hydra's run.dir,
     which in a multirun is not the job's directory: it is set to the job's.
+
+    The process group is closed after the block in every rank, also in ranks that torchrun or
+    SLURM started: what rank 0 computes alone after training (the final figures) must not wait
+    for ranks that have ended.
     """
 
     KEYS = (DDP_CHILD_ENV, "MASTER_ADDR", "MASTER_PORT", "NODE_RANK", "LOCAL_RANK", "WORLD_SIZE")
@@ -69,14 +166,13 @@ class LaunchedRanks:
                 run.dir = str(self.run_dir)
 
     def __exit__(self, exc_type: Any, *exc: Any) -> None:
-        if not self.launching:
-            return
-        self._end_launched_ranks(failed=exc_type is not None)
-        for key, value in self.saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+        if self.launching:
+            self._end_launched_ranks(failed=exc_type is not None)
+            for key, value in self.saved.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
         import torch.distributed as dist
 
         if dist.is_available() and dist.is_initialized():

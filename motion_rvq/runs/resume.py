@@ -27,6 +27,7 @@ RESUMABLE_OVERRIDES = (
     "data.num_workers",
     "callbacks.progress_bar",
     "eval_train_split",
+    "ddp_timeout_s",
 )
 
 

@@ -4,6 +4,7 @@ Trainer from a composed config, fit, and write the run's results (metrics.json).
 from __future__ import annotations
 
 import json
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,13 @@ from motion_rvq.inference import load_tokenizer, resolve_device
 from motion_rvq.metrics import bits_per_second
 from motion_rvq.protocol import first_crops, read_eval_split, run_protocol
 from motion_rvq.runs.data import data_choice, make_datamodule
-from motion_rvq.runs.ddp import LaunchedRanks, launched_as_rank_zero
+from motion_rvq.runs.ddp import (
+    LaunchedRanks,
+    launched_as_rank_zero,
+    lost_rank,
+    process_group_timeout,
+    with_timeout,
+)
 from motion_rvq.training.callbacks import ExactResume, MetricsJson, ValidateAtEnd, write_metrics
 from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
@@ -58,6 +65,18 @@ def validation_evaluator(cfg: DictConfig, feature_dim: int) -> Any:
         feature_dim=feature_dim,
     )  # fmt: skip
     return load_evaluator(files, "cpu", bool(settings.trust_checkpoint))
+
+
+def ddp_timeout(cfg: DictConfig) -> timedelta:
+    """How long a rank waits for the others in a collective (`ddp_timeout_s`, or its default
+    for the accelerator: `motion_rvq.runs.ddp.process_group_timeout`)."""
+    return process_group_timeout(cfg.get("ddp_timeout_s"), OmegaConf.select(cfg, "trainer.accelerator"))
+
+
+def trainer_arguments(cfg: DictConfig) -> dict[str, Any]:
+    """`cfg.trainer` as Lightning Trainer arguments, a DDP strategy (ddp, ddp_spawn, ...) built
+    with the process-group timeout `ddp_timeout`."""
+    return with_timeout(OmegaConf.to_container(cfg.trainer, resolve=True), ddp_timeout(cfg))
 
 
 def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
@@ -121,7 +140,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         if bar is not None:
             callbacks.append(bar)
         trainer = L.Trainer(
-            **OmegaConf.to_container(cfg.trainer, resolve=True),
+            **trainer_arguments(cfg),
             logger=logger,
             callbacks=callbacks,
             plugins=[AtomicCheckpointIO()],
@@ -156,9 +175,14 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
-        full = record_failure(metrics_path, e, run_dir, step, metrics, write=rank_zero)
+        lost = None  # a rank that died or hung, said as users need it
+        if trainer is not None:
+            lost = lost_rank(e, step, trainer.world_size, trainer.global_rank, ddp_timeout(cfg), run_dir)
+        full = record_failure(metrics_path, lost or e, run_dir, step, metrics, write=rank_zero)
         if full is not None and full is not e:
             raise full from e
+        if lost is not None:
+            raise lost from e
         raise
 
 
