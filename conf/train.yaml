@@ -12,6 +12,7 @@ defaults:
   - hydra: default
   - experiment: null
   - debug: null
+  - hparams_search: null
   - _self_
 
 seed: 42
