@@ -11,8 +11,10 @@ from __future__ import annotations
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -170,6 +172,21 @@ class Commands:
         """Start `command ARGS` in `cwd` and return at once (for signals and kills)."""
         cwd.mkdir(parents=True, exist_ok=True)
         return subprocess.Popen(self.argv(command, *args), cwd=cwd, **kwargs)
+
+    def kill_when(self, command: str, *args: str, cwd: Path, ready: Callable[[], bool], what: str) -> None:
+        """Run `command ARGS` in `cwd` in a session of its own until `ready()` holds, then SIGKILL
+        the whole session (the command and every process it started). Fails if the command ends
+        first, or after 300 s (a hang guard, not a figure); `what` says what `ready` waits for."""
+        proc = self.popen(command, *args, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                          start_new_session=True)  # fmt: skip
+        deadline = time.time() + 300
+        try:
+            while not ready():
+                assert time.time() < deadline and proc.poll() is None, f"{command} ended before {what}"
+                time.sleep(0.05)
+        finally:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 @pytest.fixture(scope="session")

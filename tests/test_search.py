@@ -6,10 +6,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import signal
-import subprocess
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -57,20 +53,10 @@ def search(commands, tmp_path_factory):
     root = tmp_path_factory.mktemp("search")
     sw = root / "sw"
     args = [*SEARCH, f"hydra.sweep.dir={sw}"]
-    proc = commands.popen(
-        "motion-rvq-train",
-        *args,
-        cwd=root / "cwd",
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    deadline = time.time() + 300
-    while not (sw / "2" / "checkpoints" / "last.ckpt").exists():
-        assert time.time() < deadline and proc.poll() is None, "the search ended before trial 2 checkpointed"
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    commands.kill_when(
+        "motion-rvq-train", *args, cwd=root / "cwd",
+        ready=(sw / "2" / "checkpoints" / "last.ckpt").exists, what="trial 2 checkpointed",
+    )  # fmt: skip
     killed = states(load(sw))
     mtimes = {n: (sw / n / "metrics.json").stat().st_mtime_ns for n in ("0", "1")}
     again = commands("motion-rvq-train", *args, cwd=root / "cwd", check=False)

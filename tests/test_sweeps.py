@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -61,22 +57,10 @@ def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinish
         "callbacks.checkpoint.every_n_train_steps=2",
         "model.num_quantizers=1,2",
     )
-    proc = commands.popen(
-        "motion-rvq-train",
-        *sweep_args(sw, *args),
-        cwd=tmp_path / "cwd",
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    deadline = time.time() + 300
-    while not (sw / "1" / "checkpoints" / "last.ckpt").exists():  # job 0 done, job 1 under way
-        assert time.time() < deadline and proc.poll() is None, (
-            "the sweep ended before job 1 saved a checkpoint"
-        )
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    commands.kill_when(  # job 0 done, job 1 under way
+        "motion-rvq-train", *sweep_args(sw, *args), cwd=tmp_path / "cwd",
+        ready=(sw / "1" / "checkpoints" / "last.ckpt").exists, what="job 1 saved a checkpoint",
+    )  # fmt: skip
     first = statuses(sw)
     assert first["0"]["status"] == "completed" and first.get("1", {}).get("status") != "completed"
     done_mtime = (sw / "0" / "metrics.json").stat().st_mtime_ns

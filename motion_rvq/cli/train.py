@@ -23,8 +23,14 @@ from motion_rvq.cli.common import CONFIG_DIR, report_failure
 from motion_rvq.config.checks import checked_hydra_main, validate_config
 from motion_rvq.config.schema import ConfigError
 from motion_rvq.runs.ddp import child_job, launched_as_rank_zero
-from motion_rvq.runs.lock import RunDirLocked, RunLock
-from motion_rvq.runs.resume import RunDirConflict, resume_config, save_run_config, sweep_job_state
+from motion_rvq.runs.lock import holding
+from motion_rvq.runs.resume import (
+    RunDirConflict,
+    job_run_dir,
+    resume_config,
+    save_run_config,
+    sweep_job_state,
+)
 from motion_rvq.runs.sweeps import as_number, read_job
 from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
@@ -75,7 +81,7 @@ def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
 
     hydra_cfg = HydraConfig.get()
-    run_dir = Path(cfg.resume) if cfg.get("resume") else Path(hydra_cfg.runtime.output_dir)
+    run_dir = job_run_dir(cfg, hydra_cfg.runtime.output_dir)
     with one_job_in(run_dir):
         return train(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.mode == RunMode.MULTIRUN)
 
@@ -88,23 +94,8 @@ def one_job_in(run_dir: Path) -> Iterator[None]:
     if not launched_as_rank_zero():
         yield
         return
-    lock = RunLock(run_dir)
-    try:
-        dead = lock.take()
-    except RunDirLocked as e:
-        print(f"motion-rvq-train: {e}", file=sys.stderr)
-        sys.exit(1)
-    except OSError as e:
-        print(
-            f"motion-rvq-train failed: cannot write the lock {lock.path}: {e.strerror or e}", file=sys.stderr
-        )
-        sys.exit(1)
-    if dead is not None:
-        print(f"motion-rvq-train: took over {lock.path} from a job that is gone: {dead.describe()}")
-    try:
+    with holding(run_dir, "motion-rvq-train"):
         yield
-    finally:
-        lock.release()
 
 
 def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) -> float | None:

@@ -29,6 +29,8 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -300,3 +302,26 @@ class RunLock:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+@contextmanager
+def holding(path: Path, command: str, who: str = "a job", speaker: str | None = None) -> Iterator[None]:
+    """While the block runs, this process holds `path`'s RunLock. Held by a live process
+    already, or not writable: one line on stderr naming it (`command`: the program's name), exit
+    code 1. A lock left by a process that is gone is taken over, saying so in one line:
+    "<speaker>: took over <lock> from <who> that is gone: <holder>" (speaker: `command`)."""
+    lock = RunLock(path)
+    try:
+        dead = lock.take()
+    except RunDirLocked as e:
+        print(f"{command}: {e}", file=sys.stderr)
+        sys.exit(1)
+    except OSError as e:
+        print(f"{command} failed: cannot write the lock {lock.path}: {e.strerror or e}", file=sys.stderr)
+        sys.exit(1)
+    if dead is not None:
+        print(f"{speaker or command}: took over {lock.path} from {who} that is gone: {dead.describe()}")
+    try:
+        yield
+    finally:
+        lock.release()

@@ -17,13 +17,13 @@ from __future__ import annotations
 import os
 import signal
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig
 
 from motion_rvq.runs.ddp import launched_as_rank_zero
+from motion_rvq.runs.resume import job_run_dir
 from motion_rvq.runs.sweeps import read_job
 from motion_rvq.training.checkpoints import LastCheckpoint
 
@@ -64,11 +64,6 @@ def _on_requeue_signal(signum: int, frame: Any) -> None:
         _job.submitit_handler(signum, frame)
 
 
-def job_dir(config: DictConfig) -> Path:
-    """The directory the job trains in (as `motion_rvq.cli.train.main` picks it)."""
-    return Path(config.resume) if config.get("resume") else Path(config.hydra.runtime.output_dir)
-
-
 class RequeueAfterCheckpoint(Callback):
     """Hydra callback for jobs run by submitit: the signal before the time limit stops training
     with `last.ckpt` written, then submitit requeues the job (see the module's docstring).
@@ -90,7 +85,7 @@ class RequeueAfterCheckpoint(Callback):
         handler, received = _job.submitit_handler, _job.received
         signal.signal(_job.number, handler)
         _job.submitit_handler = None
-        run_dir = job_dir(config)
+        run_dir = job_run_dir(config, config.hydra.runtime.output_dir)
         if not received or not launched_as_rank_zero():
             return
         job = read_job(run_dir, run_dir.name)

@@ -35,6 +35,12 @@ class RunDirConflict(ConfigError):
     """The run directory holds a run of another config: nothing there may be touched."""
 
 
+def job_run_dir(cfg: DictConfig, output_dir: str | Path) -> Path:
+    """The directory a training job works in: `resume=`'s run directory, else Hydra's output
+    directory for the job (`output_dir`)."""
+    return Path(cfg.resume) if cfg.get("resume") else Path(output_dir)
+
+
 def override_keys(overrides: Sequence[str]) -> list[str]:
     """The config keys that command-line overrides set (`+`, `++`, `~` dropped), hydra.* left out."""
     keys = [item.split("=", 1)[0].lstrip("+~") for item in overrides]

@@ -31,7 +31,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from motion_rvq.atomic import save_json_atomic, save_text_atomic
-from motion_rvq.runs.lock import RunDirLocked, RunLock
+from motion_rvq.runs.lock import holding
 from motion_rvq.runs.search_space import (
     SAMPLERS,
     Param,
@@ -418,15 +418,5 @@ def run_search(sweeper: Any, arguments: list[str]) -> list[Sequence[JobReturn]]:
 def one_search_in(sweep_dir: Path) -> Iterator[None]:
     """While the block runs, this search holds the sweep dir's lock (motion_rvq.runs.lock): a
     second search there exits 1 naming the first; a killed search's lock is taken over."""
-    lock = RunLock(sweep_dir)
-    try:
-        dead = lock.take()
-    except RunDirLocked as e:
-        print(f"motion-rvq-train: {e}", file=sys.stderr)
-        sys.exit(1)
-    if dead is not None:
-        print(f"search {sweep_dir}: took over {lock.path} from a search that is gone: {dead.describe()}")
-    try:
+    with holding(sweep_dir, "motion-rvq-train", who="a search", speaker=f"search {sweep_dir}"):
         yield
-    finally:
-        lock.release()
