@@ -16,6 +16,22 @@ def world_size() -> int:
     return 1
 
 
+def rank() -> int:
+    """This process's rank in the default group (0 when there is none)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank()
+    return 0
+
+
+def share_host_rng(device: torch.device) -> None:
+    """Set torch's CPU generator on every rank to rank 0's (through `device`, the collectives'
+    device), so that host-side draws agree on every rank from then on. Called once."""
+    if world_size() > 1:
+        state = torch.get_rng_state().to(device)
+        dist.broadcast(state, src=0)
+        torch.set_rng_state(state.cpu())
+
+
 def all_reduce_sum_(*tensors: Tensor) -> None:
     """Sum each tensor over all ranks, in place."""
     if world_size() > 1:

@@ -108,7 +108,7 @@ def test_trainer_gpu_accepts_bf16_mixed_and_32_true(compose, tiny_training):
 
 
 # --------------------------------------------------------------------------- torch.compile
-def test_compile_in_place_keeps_keys_and_checkpoints_load_either_way(data_dir, tmp_path):
+def test_a_compiled_step_keeps_keys_and_checkpoints_load_either_way(data_dir, tmp_path):
     from torch._dynamo.utils import counters
 
     torch._dynamo.reset()
@@ -119,9 +119,9 @@ def test_compile_in_place_keeps_keys_and_checkpoints_load_either_way(data_dir, t
         module=RVQVAEModule(model={**TINY_MODEL, "compile": "eager"}, feature_dim=263),
     )
     assert compiled.compile_backend == "eager"
-    assert compiled.model.encoder._compiled_call_impl is not None  # configure_model compiled them
-    assert compiled.model.decoder._compiled_call_impl is not None
-    assert counters["stats"]["unique_graphs"] >= 2  # the fit really ran them through torch.compile
+    assert compiled._compiled_step is not None  # configure_model compiled the step
+    assert compiled.model.encoder._compiled_call_impl is None  # no module wrapped
+    assert counters["stats"]["unique_graphs"] >= 1  # the fit really ran the step through torch.compile
     plain = RVQVAEModule(model=TINY_MODEL, feature_dim=263)
     assert list(compiled.state_dict()) == list(plain.state_dict())  # no _orig_mod. anywhere
     assert compiled.hparams["model"] == plain.hparams["model"]  # no `compile` in the saved config
@@ -154,4 +154,4 @@ def test_compile_false_compiles_nothing():
     module = RVQVAEModule(model={**TINY_MODEL, "compile": False}, feature_dim=263)
     module.configure_model()
     assert module.compile_backend is None
-    assert module.model.encoder._compiled_call_impl is None
+    assert module._compiled_step is None

@@ -89,7 +89,7 @@ def build(schema: Any, given: Mapping[str, Any]) -> Any:
 
 
 def compile_backend(value: Any) -> str | None:
-    """The `model.compile` setting -> the torch.compile backend for encoder and decoder, or None.
+    """The `model.compile` setting -> the torch.compile backend of the training step, or None.
 
     false (or null): not compiled; true: torch.compile's default backend, inductor; a string: that
     backend ("eager" and "aot_eager" trace without generating code: for tests and debugging).

@@ -5,9 +5,15 @@ restart of dead codes. `ResidualVectorQuantizer` runs a stack of them on success
 with quantization dropout, and passes the gradient through one straight-through estimator on
 the summed code: the encoder's gradient from the reconstruction is the decoder's input gradient.
 
-Everything here computes in float32, also under autocast. Vectors are handled as a compact
-(M, d) matrix of the real latent steps only, so padding never enters a distance, a statistic
-or the commitment loss.
+Everything here computes in float32, also under autocast. Latents (B, d, n) are handled as one
+(B n, d) matrix of every step, padded ones included, so that no shape depends on the data: a
+padded step is zeroed, is assigned the extra all-zero code K (its residual stays zero), and is
+counted nowhere, so padding never enters a statistic, a restart or the commitment loss.
+
+After the codebooks' one-time initialisation (a host decision on the first training batch) a
+call reads nothing back from the device: restarts are `torch.where`s decided on it, and every
+collective has the same shape on every rank at every step. The dropout depth is drawn on the
+host (torch's CPU generator) before the call.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ from torch import Tensor, nn
 from motion_rvq import distributed
 from motion_rvq.checks import check_float, check_int
 from motion_rvq.model.masking import check_mask
+
+SUMS_METHODS = ("index_add", "one_hot")
+SCORE_BLOCK_BYTES = 4 << 20  # CPU: distance scores computed and reduced this many bytes at a time
 
 
 # --------------------------------------------------------------------------- small helpers
@@ -50,12 +59,41 @@ def row_argmax(scores: Tensor, block: int = 32) -> Tensor:
     row's best block of `block` columns, and only that block is searched for the index.
     """
     m, k = scores.shape
-    if k % block or k < 2 * block:
-        return scores.max(dim=1).indices
+    if k % block or k < 2 * block or scores.device.type != "cpu" or torch.compiler.is_compiling():
+        return scores.argmax(dim=1)
     blocks = scores.view(m, k // block, block)
     best_block = blocks.amax(dim=2).max(dim=1).indices  # (M,)
     within = blocks[torch.arange(m, device=scores.device), best_block].max(dim=1).indices
-    return best_block * block + within
+    return best_block.mul_(block).add_(within)
+
+
+def code_counts(idx: Tensor, num_codes: int) -> Tensor:
+    """How often each of `num_codes` codes occurs in idx (M,), as float32 (a fixed shape, unlike
+    `bincount`, and exact up to 2^24 per code)."""
+    counts = torch.zeros(num_codes, dtype=torch.float32, device=idx.device)
+    return counts.index_add_(0, idx, torch.ones(idx.shape, dtype=torch.float32, device=idx.device))
+
+
+def code_sums(x: Tensor, idx: Tensor, num_codes: int, method: str = "index_add") -> Tensor:
+    """(num_codes, d): the sum of the rows of x (M, d) assigned to each code by idx (M,).
+
+    "index_add" scatters the rows (the fastest on CPU; on CUDA it adds with atomics, in no fixed
+    order); "one_hot" is a (K, M) @ (M, d) matmul, deterministic everywhere and M K d FLOP.
+    """
+    if method == "index_add":
+        return x.new_zeros((num_codes, x.shape[1])).index_add_(0, idx, x)
+    if method == "one_hot":
+        one_hot = torch.nn.functional.one_hot(idx, num_codes).to(x.dtype)
+        return one_hot.t().mm(x)
+    raise ValueError(f"sums method {method!r}: expected one of {', '.join(SUMS_METHODS)}")
+
+
+def default_sums_method(device: torch.device) -> str:
+    """The EMA sums' method for a device: the one-hot matmul where torch is asked for
+    deterministic algorithms on CUDA, else index_add (benchmarks/bench_quantizer.py measures both)."""
+    if device.type == "cuda" and torch.are_deterministic_algorithms_enabled():
+        return "one_hot"
+    return "index_add"
 
 
 def code_perplexity(counts: Tensor) -> Tensor:
@@ -69,53 +107,42 @@ def code_usage(counts: Tensor) -> Tensor:
     return (counts > 0).float().mean()
 
 
-def flatten_steps(z: Tensor, mask: Tensor | None, out: Tensor | None = None) -> Tensor:
-    """(B, d, n) -> a contiguous (M, d) matrix of the real steps (M = B n without a mask).
-
-    Without a mask the rows are written into `out` when given (a reusable workspace).
-    """
-    b, d, n = z.shape
-    if mask is not None:
-        return z.transpose(1, 2)[mask]
-    if out is None:
-        out = torch.empty((b * n, d), dtype=z.dtype, device=z.device)
-    out.view(b, n, d).copy_(z.transpose(1, 2))
-    return out
-
-
-def unflatten_steps(x: Tensor, mask: Tensor | None, b: int, n: int) -> Tensor:
-    """(M, d) -> (B, d, n) in (B, n, d) memory order, zero at padded steps (a view without a mask)."""
-    if mask is None:
-        return x.view(b, n, x.shape[1]).transpose(1, 2)
-    full = x.new_zeros((b, n, x.shape[1]))
-    full[mask] = x
-    return full.transpose(1, 2)
-
-
-def unflatten_indices(idx: Tensor, mask: Tensor | None, b: int, n: int) -> Tensor:
-    """(M,) -> (B, n) long, -1 at padded steps."""
-    if mask is None:
-        return idx.view(b, n)
-    full = idx.new_full((b, n), -1)
-    full[mask] = idx
-    return full
+def score_block_rows(m: int, k: int, device: torch.device) -> int:
+    """Rows of the (M, K) score matrix to compute and reduce at a time: on CPU a block of about
+    SCORE_BLOCK_BYTES, reduced while it is still in cache; elsewhere (and compiled) all of them."""
+    if device.type != "cpu" or torch.compiler.is_compiling():
+        return max(m, 1)
+    rows = max(256, SCORE_BLOCK_BYTES // (4 * k))
+    if m <= rows:
+        return max(m, 1)
+    blocks = -(-m // rows)
+    return (-(-m // blocks) + 7) // 8 * 8  # equal blocks, rows a multiple of 8
 
 
 class Workspace:
     """Reusable scratch tensors for the quantizer's hot loop.
 
-    Fresh multi-megabyte tensors cost page faults on every call (more than the arithmetic on
-    them here); the loop's internal temporaries live in these buffers instead. Nothing that
-    leaves the quantizer (outputs, tensors kept for backward) is ever taken from here.
+    Fresh multi-megabyte tensors cost page faults on every eager call (more than the arithmetic
+    on them here); the loop's internal temporaries live in these buffers instead. Nothing that
+    leaves the quantizer (outputs, tensors kept for backward) is ever taken from here. Compiled,
+    every request is a fresh tensor: the compiler plans the memory itself.
     """
 
     def __init__(self) -> None:
         self._buffers: dict[str, Tensor] = {}
 
     def get(self, name: str, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        if torch.compiler.is_compiling():
+            return torch.empty(shape, dtype=like.dtype, device=like.device)
         numel = math.prod(shape)
         buf = self._buffers.get(name)
-        if buf is None or buf.numel() < numel or buf.dtype != like.dtype or buf.device != like.device:
+        if (
+            buf is None
+            or buf.numel() < numel
+            or buf.dtype != like.dtype
+            or buf.device != like.device
+            or (buf.is_inference() and not torch.is_inference_mode_enabled())  # made in eval, now training
+        ):
             buf = torch.empty(numel, dtype=like.dtype, device=like.device)
             self._buffers[name] = buf
         return buf[:numel].view(shape)
@@ -163,6 +190,7 @@ class VectorQuantizer(nn.Module):
         self.register_buffer("embed_sum", self.codebook.clone())
         self.register_buffer("initialized", torch.tensor(False))
         self.workspace = Workspace()
+        self._ready = False  # the `initialized` buffer, read once on the host and then known
 
     def extra_repr(self) -> str:
         return (
@@ -170,20 +198,39 @@ class VectorQuantizer(nn.Module):
             f"dead_code_threshold={self.dead_code_threshold}"
         )
 
+    @property
+    def ready(self) -> bool:
+        """Whether the codebook has been initialised from data. Reads the `initialized` buffer
+        only until it says so; a loaded state_dict is read again."""
+        if not self._ready:
+            self._ready = bool(self.initialized)
+        return self._ready
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        super()._load_from_state_dict(*args, **kwargs)
+        self._ready = False
+
     @torch.no_grad()
-    def nearest(self, x: Tensor, scores: Tensor | None = None) -> Tensor:
+    def nearest(self, x: Tensor) -> Tensor:
         """Index (M,) of the nearest code to each row of x (M, d) by squared L2.
 
-        argmin |x - e|^2 = argmax (x.e - |e|^2 / 2): one matmul; |x|^2 does not change the
-        winner. `scores` is an optional (M, K) workspace.
+        argmin |x - e|^2 = argmax (x.e - |e|^2 / 2): one matmul; |x|^2 does not change the winner.
         """
         half_sq_norm = self.codebook.pow(2).sum(1).mul_(-0.5)
-        scores = torch.addmm(half_sq_norm, x, self.codebook.t(), out=scores)
-        return row_argmax(scores)
+        return row_argmax(torch.addmm(half_sq_norm, x, self.codebook.t()))
 
     def lookup(self, idx: Tensor) -> Tensor:
         """Codes (M, d) of indices (M,)."""
         return self.codebook.index_select(0, idx)
+
+    def code_table(self, padded: bool) -> Tensor:
+        """The codebook, with an extra all-zero code K (the padded steps') when `padded`."""
+        if not padded:
+            return self.codebook
+        table = self.workspace.get("table", (self.num_embeddings + 1, self.dim), self.codebook)
+        table[: self.num_embeddings] = self.codebook
+        table[self.num_embeddings] = 0.0
+        return table
 
     @torch.no_grad()
     def initialize_from(self, x: Tensor) -> None:
@@ -200,49 +247,26 @@ class VectorQuantizer(nn.Module):
         self.embed_sum.copy_(codes)
         self.cluster_size.fill_(1.0)
         self.initialized.fill_(True)
+        self._ready = True
 
     @torch.no_grad()
-    def update(self, x: Tensor, idx: Tensor) -> tuple[Tensor, Tensor]:
-        """EMA update from vectors x (M, d) assigned to idx (M,), then restart dead codes.
-
-        Returns (counts (K,) of this batch, number of codes restarted).
-        """
-        counts = torch.bincount(idx, minlength=self.num_embeddings)
-        sums = torch.zeros_like(self.embed_sum).index_add_(0, idx, x)
-        distributed.all_reduce_sum_(counts, sums)  # the global batch's, the same on every rank
+    def ema_update(self, counts: Tensor, sums: Tensor) -> None:
+        """EMA step from this (global) batch's code counts (K,) and sums (K, d)."""
         ema_inplace(self.cluster_size, counts.to(self.cluster_size.dtype), self.decay)
         ema_inplace(self.embed_sum, sums, self.decay)
         self.codebook.copy_(self.embed_sum / laplace_smoothing(self.cluster_size, self.eps).unsqueeze(1))
-        return counts, self._restart_dead_codes(x)
 
-    def _restart_dead_codes(self, x: Tensor) -> Tensor:
-        if self.dead_code_threshold <= 0:
-            return torch.zeros((), dtype=torch.long, device=x.device)
-        dead = self.cluster_size < self.dead_code_threshold
-        if distributed.world_size() > 1:
-            fresh = self._fresh_codes_from_all_ranks(x, dead)
-        elif x.shape[0] == 0:
-            return torch.zeros((), dtype=torch.long, device=x.device)
-        else:
-            fresh = x[torch.randint(x.shape[0], (self.num_embeddings,), device=x.device)]
+    @torch.no_grad()
+    def restart_dead_codes(self, fresh: Tensor, any_vectors: Tensor) -> Tensor:
+        """Codes whose EMA count is below the threshold restart at `fresh` (K, d) rows, drawn
+        from the batch's real vectors; nothing restarts when the batch had none (`any_vectors`,
+        a bool tensor). Decided on the device; returns how many codes restarted."""
+        dead = (self.cluster_size < self.dead_code_threshold) & any_vectors
         keep = ~dead.unsqueeze(1)
         self.codebook.copy_(torch.where(keep, self.codebook, fresh))
         self.embed_sum.copy_(torch.where(keep, self.embed_sum, fresh * self.dead_code_threshold))
         self.cluster_size.masked_fill_(dead, self.dead_code_threshold)
         return dead.sum()
-
-    def _fresh_codes_from_all_ranks(self, x: Tensor, dead: Tensor) -> Tensor:
-        """K candidate codes drawn from every rank's vectors, the same on every rank (rank 0's
-        draw), as one process would draw them from the whole batch. The vectors are gathered
-        only when a code is dead, a decision every rank takes alike (the counts are global)."""
-        if bool(dead.any()):
-            everything = distributed.all_gather_rows(x)
-            pick = torch.randint(max(everything.shape[0], 1), (self.num_embeddings,), device=x.device)
-            fresh = everything[pick] if everything.shape[0] else self.codebook.clone()
-        else:  # draw all the same, so each rank's random stream moves as one process's would
-            torch.randint(max(x.shape[0], 1), (self.num_embeddings,), device=x.device)
-            fresh = self.codebook.clone()
-        return distributed.broadcast_(fresh)
 
     def num_dead_codes(self) -> Tensor:
         """Codes whose EMA count is below the restart threshold now."""
@@ -251,6 +275,8 @@ class VectorQuantizer(nn.Module):
     def forward(self, z: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """z (B, d, n) -> (quantized (B, d, n), indices (B, n) with -1 at padding, commitment loss)."""
         mask = check_latent(z, mask, self.dim)
+        if self.training and not self.ready:
+            initialize_layers(z, mask, [self])
         q, tokens, commit = residual_quantize(z, mask, [self], update=self.training, workspace=self.workspace)
         return q, tokens[0], commit
 
@@ -279,71 +305,176 @@ class QuantizerOutput(NamedTuple):
     stats: QuantizerStats
 
 
-class _ResidualSTE(torch.autograd.Function):
-    """Forward: the residual loop, without autograd. Backward: the straight-through estimator
-    (dL/dz = dL/dq) plus the closed-form gradient of the commitment loss.
+class _StraightThrough(torch.autograd.Function):
+    """Forward: the quantized value and the commitment loss, computed without autograd.
+    Backward: the straight-through estimator (dL/dz = dL/dq) plus the closed-form gradient of
+    the commitment loss, `commit_grad` (B, d, n):
 
     commit = c * sum_l mean(r_{l+1}^2) with r_{l+1} = z - sum_{k<=l} sg(q_k), so
     d commit / dz = 2 c / (M d) * sum_l r_{l+1}.
     """
 
     @staticmethod
-    def forward(ctx, z, mask, layers, update, stats, workspace):
+    def forward(ctx, z, quantized, commit, commit_grad):
         ctx.set_materialize_grads(False)
-        b, d, n = z.shape
-        r = flatten_steps(z, mask, None if mask is not None else workspace.get("residual", (b * n, d), z))
-        m = r.shape[0]  # r becomes each layer's residual in turn
-        need_grad = ctx.needs_input_grad[0]
-        residual_sum = workspace.get("residual_sum", (m, d), r) if need_grad else None
-        codes = workspace.get("codes", (m, d), r)
-        commit = z.new_zeros(())
-        tokens = []
-        for i, layer in enumerate(layers):
-            collective = distributed.world_size() > 1  # every rank must join, also with no vectors
-            if update and not bool(layer.initialized) and (m > 0 or collective):
-                layer.initialize_from(r)
-            idx = layer.nearest(r, workspace.get("scores", (m, layer.num_embeddings), r))
-            torch.index_select(layer.codebook, 0, idx, out=codes)
-            if update and (m > 0 or collective):
-                counts, restarted = layer.update(r, idx)
-            else:
-                counts = torch.bincount(idx, minlength=layer.num_embeddings)
-                restarted = torch.zeros((), dtype=torch.long, device=z.device)
-            stats.counts.append(counts)
-            stats.restarted.append(restarted)
-            r.sub_(codes)
-            if m > 0 and layer.commitment_cost > 0:
-                flat = r.view(-1)
-                commit = commit + torch.dot(flat, flat) * (layer.commitment_cost / (m * d))
-            if residual_sum is not None:
-                if i == 0:
-                    torch.mul(r, layer.commitment_cost, out=residual_sum)
-                else:
-                    residual_sum.add_(r, alpha=layer.commitment_cost)
-            tokens.append(unflatten_indices(idx, mask, b, n))
-        if residual_sum is not None:
-            # kept for backward in z's layout, so the backward is one fused pass
-            scale = 2.0 / max(m * d, 1)
-            ctx.residual_sum = torch.mul(
-                unflatten_steps(residual_sum, mask, b, n),
-                scale,
-                out=torch.empty_like(z, memory_format=torch.contiguous_format),
-            )
-        ctx.mark_non_differentiable(*tokens)
-        real_z = z if mask is None else z.masked_fill(~mask.unsqueeze(1), 0.0)
-        quantized = torch.sub(real_z, unflatten_steps(r, mask, b, n))  # the sum of the codes, (B, d, n)
-        return (quantized, commit, *tokens)
+        ctx.save_for_backward(commit_grad)
+        return quantized.clone(), commit.clone()
 
     @staticmethod
-    def backward(ctx, grad_q, grad_commit, *_):
+    def backward(ctx, grad_q, grad_commit):
+        (commit_grad,) = ctx.saved_tensors
         grad_z = grad_q
-        if grad_commit is not None:
+        if grad_commit is not None and commit_grad is not None:
             grad_z = (
-                ctx.residual_sum * grad_commit
+                commit_grad * grad_commit
                 if grad_z is None
-                else torch.addcmul(grad_q, ctx.residual_sum, grad_commit)
+                else torch.addcmul(grad_q, commit_grad, grad_commit)
             )
-        return grad_z, None, None, None, None, None
+        return grad_z, None, None, None
+
+
+class _Search(NamedTuple):
+    indices: list[Tensor]  # (M,) per layer, K at padded steps
+    residual: Tensor  # (M, d): the last layer's residual, 0 at padded steps
+    commit: Tensor  # sum_l c_l |r_{l+1}|^2 over every step (padded ones are 0)
+    residual_sum: Tensor | None  # (M, d): sum_l c_l r_{l+1}, when a gradient is wanted
+    sums: list[Tensor] | None  # (K + 1, d) per layer: the vectors assigned to each code (row K: padding)
+
+
+@torch.no_grad()
+def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool, need_sums: bool,
+            workspace: Workspace) -> _Search:  # fmt: skip
+    """Assign each row of x (M, d) (zero at padded rows) to its nearest code, layer after layer.
+
+    On CPU the rows go in blocks that run through every layer while their scores are in cache.
+    """
+    m, d = x.shape
+    k = layers[0].num_embeddings
+    r = workspace.get("residual", (m, d), x)
+    r.copy_(x)
+    residual_sum = torch.empty_like(x) if need_grad else None
+    sums = [x.new_zeros((k + 1, d)) for _ in layers] if need_sums else None
+    indices = [torch.empty(m, dtype=torch.long, device=x.device) for _ in layers]
+    half_sq_norms = [layer.codebook.pow(2).sum(1).mul_(-0.5) for layer in layers]
+    commits = [x.new_zeros(()) for _ in layers]
+    rows = score_block_rows(m, k, x.device)
+    compiling = torch.compiler.is_compiling()
+    for start in range(0, m, rows):
+        stop = min(start + rows, m)
+        block = r[start:stop]
+        for i, layer in enumerate(layers):
+            if compiling:
+                scores = torch.addmm(half_sq_norms[i], block, layer.codebook.t())
+            else:  # a plain matmul and a pass in cache: addmm's broadcast copy of the bias costs more
+                scores = workspace.get("scores", (stop - start, k), x)
+                torch.mm(block, layer.codebook.t(), out=scores).add_(half_sq_norms[i])
+            best = row_argmax(scores)
+            if padded is not None:
+                best = best.masked_fill_(padded[start:stop], k)
+            indices[i][start:stop] = best
+            if sums is not None:
+                sums[i].index_add_(0, best, block)
+            if compiling:
+                block.sub_(tables[i].index_select(0, best))
+            else:
+                block.sub_(
+                    torch.index_select(tables[i], 0, best, out=workspace.get("codes", (stop - start, d), x))
+                )
+            if layer.commitment_cost > 0:
+                flat = block.reshape(-1)
+                commits[i] = commits[i] + torch.dot(flat, flat)
+            if residual_sum is not None:
+                part = residual_sum[start:stop]
+                if i == 0:
+                    part.copy_(block).mul_(layer.commitment_cost)
+                else:
+                    part.add_(block, alpha=layer.commitment_cost)
+    commit = x.new_zeros(())
+    for layer, c in zip(layers, commits, strict=True):
+        if layer.commitment_cost > 0:
+            commit = commit + c * layer.commitment_cost
+    return _Search(indices, r, commit, residual_sum, sums)
+
+
+def _restart_candidates(
+    x: Tensor, valid: Tensor | None, real: Tensor, search: _Search, tables
+) -> list[Tensor]:
+    """K rows per layer for dead codes to restart from: the inputs of each layer at K steps drawn
+    uniformly from the real steps of the whole batch (every rank's, in rank order), the same on
+    every rank, as one process would draw them. One draw serves every layer of the call."""
+    m = x.shape[0]
+    k = tables[0].shape[0] - (1 if valid is not None else 0)
+    world = distributed.world_size()
+    u = distributed.broadcast_(torch.rand(k, device=x.device))  # every rank takes rank 0's draw
+    if world > 1:
+        per_rank = distributed.all_gather_stack(real.reshape(1)).reshape(-1)  # real steps of each rank
+        total = per_rank.sum()
+        offset = per_rank[: distributed.rank()].sum()
+    else:
+        total, offset = real, torch.zeros_like(real)
+    pick = (u * total).long().clamp_(max=(total - 1).clamp(min=0))  # global real-step index
+    local = pick - offset
+    if valid is not None:
+        position = torch.searchsorted(valid.long().cumsum(0), local.clamp(min=0), right=True)
+    else:
+        position = local
+    position = position.clamp(0, max(m - 1, 0))
+    rows = x[position] if m else x.new_zeros((k, x.shape[1]))
+    candidates = []
+    for i, table in enumerate(tables):
+        candidates.append(rows)
+        if i + 1 < len(tables) and m:
+            rows = rows - table.index_select(0, search.indices[i][position])
+    if world > 1:  # the rank that holds a drawn step gives it, the others give zeros
+        owned = ((local >= 0) & (local < real)).unsqueeze(1).to(x.dtype)
+        candidates = [c * owned for c in candidates]
+    return candidates
+
+
+@torch.no_grad()
+def _update(
+    layers, x: Tensor, valid: Tensor | None, real: Tensor, search: _Search, tables
+) -> tuple[list, list]:
+    """EMA update of every layer from the whole (global) batch, then restarts; returns the
+    global code counts and the codes restarted, per layer. One all-reduce serves every layer."""
+    k = layers[0].num_embeddings
+    counts = [code_counts(idx, k + 1)[:k] for idx in search.indices]
+    sums = [s[:k] for s in search.sums]
+    restart = any(layer.dead_code_threshold > 0 for layer in layers)
+    candidates = _restart_candidates(x, valid, real, search, tables) if restart else []
+    any_vectors = real > 0
+    if distributed.world_size() > 1:
+        parts = [*counts, *sums, *candidates, real.reshape(1).to(x.dtype)]
+        flat = torch.cat([p.reshape(-1) for p in parts])
+        distributed.all_reduce_sum_(flat)
+        pieces = torch.split(flat, [p.numel() for p in parts])
+        unpacked = [piece.view_as(p) for piece, p in zip(pieces, parts, strict=True)]
+        n = len(layers)
+        counts, sums = unpacked[:n], unpacked[n : 2 * n]
+        candidates = unpacked[2 * n : 2 * n + len(candidates)]
+        any_vectors = unpacked[-1].reshape(()) > 0
+    restarted = []
+    for i, layer in enumerate(layers):
+        layer.ema_update(counts[i], sums[i])
+        if layer.dead_code_threshold > 0:
+            restarted.append(layer.restart_dead_codes(candidates[i], any_vectors))
+        else:
+            restarted.append(torch.zeros((), dtype=torch.long, device=x.device))
+    return counts, restarted
+
+
+@torch.no_grad()
+def initialize_layers(z: Tensor, mask: Tensor | None, layers) -> None:
+    """The codebooks' one-time initialisation from a first training batch z (B, d, n): each
+    layer not yet initialised draws its codes from the real steps' residuals after the layers
+    before it. A host decision (the steps are compacted), taken once."""
+    r = z.detach().float().transpose(1, 2)
+    r = r[mask] if mask is not None else r.reshape(-1, z.shape[1])
+    for layer in layers:
+        if not layer.ready and (r.shape[0] > 0 or distributed.world_size() > 1):
+            layer.initialize_from(r)
+        if r.shape[0]:
+            r = r - layer.codebook[layer.nearest(r)]
 
 
 def residual_quantize(
@@ -358,21 +489,57 @@ def residual_quantize(
     """Quantize z (B, d, n) with `layers` in turn, in float32 whatever the autocast state.
 
     Returns (sum of the codes (B, d, n), one (B, n) index tensor per layer, commitment loss).
+    With `update` (training) the layers' EMA statistics move and dead codes restart; the
+    codebooks must be initialised (`initialize_layers`) first.
     """
     stats = stats if stats is not None else QuantizerStats([], [])
+    workspace = workspace or Workspace()
     with torch.autocast(device_type=z.device.type, enabled=False):
-        q, commit, *tokens = _ResidualSTE.apply(
-            z.float(), mask, layers, update, stats, workspace or Workspace()
+        zf = z.float()
+        b, d, n = zf.shape
+        m = b * n
+        x = workspace.get("input", (m, d), zf)
+        x.view(b, n, d).copy_(zf.detach().transpose(1, 2))
+        valid = None if mask is None else mask.reshape(m)
+        padded = None if valid is None else ~valid
+        if padded is not None:
+            x.masked_fill_(padded.unsqueeze(1), 0.0)
+        real = valid.sum() if valid is not None else torch.tensor(m, device=z.device)
+        tables = [layer.code_table(valid is not None) for layer in layers]
+        need_grad = zf.requires_grad and torch.is_grad_enabled()
+        search = _search(
+            x, padded, layers, tables, need_grad=need_grad, need_sums=update, workspace=workspace
         )
-    return q, tokens, commit
+        k = layers[0].num_embeddings
+        if update:
+            counts, restarted = _update(layers, x, valid, real, search, tables)
+        else:
+            counts = [code_counts(idx, k + 1)[:k] for idx in search.indices]
+            restarted = [torch.zeros((), dtype=torch.long, device=z.device) for _ in layers]
+        stats.counts.extend(counts)
+        stats.restarted.extend(restarted)
+        scale = 1.0 / (real.clamp(min=1) * d)
+        commit = search.commit * scale
+        quantized = torch.sub(x, search.residual).view(b, n, d).transpose(1, 2)
+        commit_grad = None
+        if search.residual_sum is not None:
+            commit_grad = search.residual_sum.mul_(2.0 * scale).view(b, n, d).transpose(1, 2)
+        if valid is None:
+            tokens = [idx.view(b, n) for idx in search.indices]
+        else:
+            tokens = [idx.masked_fill(padded, -1).view(b, n) for idx in search.indices]
+        if need_grad:
+            quantized, commit = _StraightThrough.apply(zf, quantized, commit, commit_grad)
+    return quantized, tokens, commit
 
 
 class ResidualVectorQuantizer(nn.Module):
     """`num_quantizers` EMA codebooks on successive residuals, with quantization dropout.
 
     In training, with probability `quantization_dropout` only the first k ~ U{1..V+1} layers
-    are active for the batch. Eval always uses every layer and changes no buffer.
-    `quantize` returns a call's result with its per-layer code counts and restarts.
+    are active for the batch (drawn on the host, `draw_num_active`). Eval always uses every
+    layer and changes no buffer. `quantize` returns a call's result with its per-layer code
+    counts and restarts.
     """
 
     def __init__(
@@ -401,36 +568,65 @@ class ResidualVectorQuantizer(nn.Module):
             for _ in range(num_quantizers)
         )
         self.workspace = Workspace()
+        self._host_rng_shared = False
 
     @property
     def num_embeddings(self) -> int:
         return self.layers[0].num_embeddings
 
+    @property
+    def ready(self) -> bool:
+        """Whether every layer's codebook has been initialised from data."""
+        return all(layer.ready for layer in self.layers)
+
     def draw_num_active(self) -> int:
-        """How many layers this training batch uses (quantization dropout)."""
+        """How many layers this training batch uses (quantization dropout): a host decision from
+        torch's CPU generator, which the first draw under data parallelism sets to rank 0's on
+        every rank, so that every rank draws alike from then on with no exchange."""
         active, p = self.num_quantizers, self.quantization_dropout
-        if self.training and p > 0 and float(torch.rand(())) < p:
+        if not self.training or p <= 0:
+            return active
+        if not self._host_rng_shared and distributed.world_size() > 1:
+            distributed.share_host_rng(self.layers[0].codebook.device)
+            self._host_rng_shared = True
+        if float(torch.rand(())) < p:
             active = int(torch.randint(1, self.num_quantizers + 1, ()))
-        if self.training and distributed.world_size() > 1:  # every rank takes rank 0's draw
-            device = self.layers[0].codebook.device
-            active = int(distributed.broadcast_(torch.tensor([active], device=device)))
         return active
 
-    def quantize(self, z: Tensor, mask: Tensor | None = None) -> QuantizerOutput:
+    @torch.no_grad()
+    def initialize(self, z: Tensor, mask: Tensor | None = None) -> None:
+        """Initialise every layer not yet initialised from latents z (B, d, n) (the first
+        training batch's; a training forward does it by itself when needed)."""
+        mask = check_latent(z, mask, self.layers[0].dim)
+        initialize_layers(z, mask, list(self.layers))
+
+    def quantize(
+        self, z: Tensor, mask: Tensor | None = None, *, num_active: int | None = None
+    ) -> QuantizerOutput:
         """The call `self(z, mask)` (forward hooks see it) with its per-layer statistics."""
         stats = QuantizerStats([], [])
-        return QuantizerOutput(*self(z, mask, stats=stats), stats)
+        return QuantizerOutput(*self(z, mask, stats=stats, num_active=num_active), stats)
 
     def forward(
-        self, z: Tensor, mask: Tensor | None = None, *, stats: QuantizerStats | None = None
+        self,
+        z: Tensor,
+        mask: Tensor | None = None,
+        *,
+        stats: QuantizerStats | None = None,
+        num_active: int | None = None,
     ) -> tuple[Tensor, list[Tensor], Tensor]:
         """z (B, d, n), mask (B, n) bool -> (q (B, d, n), tokens: one (B, n) per active layer, commit).
 
         q is the sum of the active layers' codes in value and z in gradient; padded steps are 0
         in q and -1 in the tokens. `stats`, when given, receives each active layer's statistics.
+        `num_active` (training): the dropout depth drawn beforehand, e.g. outside a compiled step.
         """
         mask = check_latent(z, mask, self.layers[0].dim)
-        active = list(self.layers[: self.draw_num_active()])
+        if self.training and not self.ready:
+            initialize_layers(z, mask, list(self.layers))
+        if num_active is None:
+            num_active = self.draw_num_active()
+        active = list(self.layers[:num_active])
         return residual_quantize(z, mask, active, update=self.training, stats=stats, workspace=self.workspace)
 
     @torch.no_grad()
@@ -451,14 +647,15 @@ class ResidualVectorQuantizer(nn.Module):
             raise ValueError(f"tokens[0] has shape {tuple(first.shape)}: expected (batch, steps)")
         real = first >= 0
         b, n = first.shape
-        mask = None if bool(real.all()) else real
         quantized = None
         for layer, idx in zip(self.layers, tokens, strict=False):
             if tuple(idx.shape) != (b, n):
                 raise ValueError(f"token layers differ in shape: {tuple(idx.shape)} vs {(b, n)}")
-            flat = idx.reshape(-1) if mask is None else idx[mask]
+            flat = idx[real]
             if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= layer.num_embeddings):
                 raise ValueError(f"token values must lie in [0, {layer.num_embeddings}) at real steps")
-            codes = layer.lookup(flat.long())
+            codes = layer.code_table(True).index_select(
+                0, idx.masked_fill(~real, layer.num_embeddings).reshape(-1)
+            )
             quantized = codes if quantized is None else quantized.add_(codes)
-        return unflatten_steps(quantized, mask, b, n)
+        return quantized.view(b, n, -1).transpose(1, 2)

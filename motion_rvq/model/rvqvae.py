@@ -66,11 +66,17 @@ class RVQVAE(nn.Module):
     def num_quantizers(self) -> int:
         return self.quantizer.num_quantizers
 
-    def reconstruct(self, motion: Tensor, mask: Tensor | None = None) -> Reconstruction:
-        """motion (B, D, N), mask (B, N) -> (recon, tokens per active layer, commit, quantizer stats)."""
+    def reconstruct(
+        self, motion: Tensor, mask: Tensor | None = None, *, num_active: int | None = None
+    ) -> Reconstruction:
+        """motion (B, D, N), mask (B, N) -> (recon, tokens per active layer, commit, quantizer stats).
+
+        `num_active` (training): the quantizer's dropout depth, drawn beforehand on the host
+        (`quantizer.draw_num_active()`); by default the call draws it.
+        """
         n_frames = motion.shape[-1] if motion.dim() == 3 else 0
         z, latent_mask = self._encode(motion, mask)
-        q, tokens, commit, stats = self.quantizer.quantize(z, latent_mask)
+        q, tokens, commit, stats = self.quantizer.quantize(z, latent_mask, num_active=num_active)
         recon = self.decoder(q, latent_mask)[..., :n_frames]
         return Reconstruction(self._zero_padding(recon, mask), tokens, commit, stats)
 
@@ -97,8 +103,7 @@ class RVQVAE(nn.Module):
         if not tokens:
             raise ValueError("tokens is empty: expected 1..num_quantizers (B, n) tensors")
         q = self.quantizer.decode(tokens)
-        real = tokens[0] >= 0
-        return self.decoder(q, None if bool(real.all()) else real)
+        return self.decoder(q, tokens[0] >= 0)  # eval: the same values as no mask where all are real
 
     # ------------------------------------------------------------------ internals
     def _encode(self, motion: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:

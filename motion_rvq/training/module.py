@@ -27,7 +27,7 @@ from motion_rvq.metrics import (
     update_joint_errors,
 )
 from motion_rvq.model import RVQVAE
-from motion_rvq.model.quantizer import code_perplexity, code_usage
+from motion_rvq.model.quantizer import QuantizerStats, code_perplexity, code_usage
 
 LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
 # validation: each term's sum over the set and what it is a mean over (frames, frame pairs, latent steps)
@@ -36,6 +36,8 @@ VAL_TERMS = {"rec": "frames", "global": "frames", "vel": "pairs", "commit": "ste
 # scalar): the optimizer steps done when they were measured, the number checkpoints and images
 # carry too. Validation at step 5 is the model after 5 updates; so is train/loss at step 5.
 LOG_STEP = "step"
+# A batch's key (a Python bool, set on the host): whether any of its frames is padding.
+PADDED = "padded"
 
 
 class NonFiniteLossError(RuntimeError):
@@ -84,8 +86,9 @@ class RVQVAEModule(L.LightningModule):
     first validation motions kept for `ValidationMedia` to draw (callbacks.num_render_motions).
 
     `compile` (or `model["compile"]`, the config key `model.compile`): see `compile_backend`.
-    Encoder and decoder are compiled in place (`nn.Module.compile`) in `configure_model`, so
-    state_dict keys, checkpoints and hyperparameters are the same with compile on or off.
+    The whole step (`_model_step`: encoder, quantizer, decoder and loss) is compiled as one
+    function in `configure_model`; no module is wrapped, so state_dict keys, checkpoints and
+    hyperparameters are the same with compile on or off.
     Under mixed precision the quantizer, the losses and the metrics run in float32.
     """
 
@@ -137,39 +140,64 @@ class RVQVAEModule(L.LightningModule):
         self.fid_every_n_val = int(fid_every_n_val)
         self.validations = 0
         self._fid_now = False
+        self._compiled_step = None
+        self._last_loss: dict[str, Tensor] | None = None
 
     def configure_model(self) -> None:
-        """Compile encoder and decoder in place, once, in each process (after a spawn too)."""
-        if self.compile_backend is None:
+        """Compile the whole step (`_model_step`: RVQVAE forward, quantizer and loss), once, in each
+        process (after a spawn too). One graph, fullgraph, in a single process; under data
+        parallelism the collectives run eagerly between graphs."""
+        if self.compile_backend is None or self._compiled_step is not None:
             return
-        for net in (self.model.encoder, self.model.decoder):
-            if getattr(net, "_compiled_call_impl", None) is None:
-                net.compile(backend=self.compile_backend)
+        world = self._trainer.world_size if self._trainer is not None else 1
+        self._compiled_step = torch.compile(
+            self._model_step, backend=self.compile_backend, fullgraph=world == 1
+        )
 
     # ------------------------------------------------------------------ shared
-    def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
-        motion = batch["motion"].transpose(1, 2)  # (B, D, N)
-        mask = batch["mask"] if lengths is None else frames_mask(lengths, motion.shape[-1])
-        use_mask = None if bool(mask.all()) else mask
-        out = self.model.reconstruct(motion, use_mask)
+    def _model_step(self, motion: Tensor, mask: Tensor | None, num_active: int | None):
+        """motion (B, D, N), mask (B, N) -> (recon (B, D, N) float32, loss, its parts, the quantizer's
+        per-layer code counts and restarts, the active depth): what `model.compile` compiles.
+        Nothing in it reads a value back from the device."""
+        out = self.model.reconstruct(motion, mask, num_active=num_active)
         recon = out.recon.float()  # bf16 under autocast: the losses and metrics in float32
         with torch.autocast(device_type=recon.device.type, enabled=False):
-            total, parts = compute_rvq_loss(recon, motion.float(), out.commit, use_mask, **self.loss_weights)
-        return recon, out, total, parts, mask
+            total, parts = compute_rvq_loss(recon, motion.float(), out.commit, mask, **self.loss_weights)
+        return recon, total, parts, out.stats.counts, out.stats.restarted, len(out.tokens)
+
+    def _step_function(self):
+        """The compiled step once the codebooks are initialised (their one-time initialisation
+        is a host decision, taken eagerly on the first training batch), else the eager one."""
+        if self._compiled_step is not None and self.model.quantizer.ready:
+            return self._compiled_step
+        return self._model_step
+
+    def on_before_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """Whether a batch has padded frames, decided on the host before it moves to the device
+        (a batch already on the device, as resident data's, says so itself): an unpadded
+        training batch takes the unmasked path, torch's own batch norm."""
+        if isinstance(batch, dict) and PADDED not in batch:
+            mask = batch.get("mask")
+            if isinstance(mask, Tensor) and mask.device.type == "cpu":
+                batch[PADDED] = not bool(mask.all())
+        return batch
+
+    def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
+        motion = batch["motion"].transpose(1, 2)  # (B, D, N)
+        if lengths is not None:
+            mask = frames_mask(lengths, motion.shape[-1])
+        else:  # without the host's word, the masked path: the same numbers, no device read
+            mask = batch["mask"] if batch.get(PADDED, True) else None
+        num_active = self.model.quantizer.draw_num_active() if self.model.training else None
+        recon, total, parts, counts, restarted, active = self._step_function()(motion, mask, num_active)
+        return recon, QuantizerStats(list(counts), list(restarted)), active, total, parts, mask
 
     # ------------------------------------------------------------------ training
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
-        _, out, total, parts, _ = self._forward(batch)
-        if not torch.isfinite(total):
-            bad = [k for k in LOSS_TERMS if not torch.isfinite(parts[k])]
-            raise NonFiniteLossError(
-                f"training loss is not finite at step {self.global_step}: "
-                + ", ".join(f"{k}={float(parts[k])}" for k in bad)
-                + " (the last good checkpoint is untouched; lower optim.lr or enable gradient clipping)"
-            )
+        _, stats, active, total, parts, _ = self._forward(batch)
+        self._last_loss = parts  # checked for finiteness before the optimizer step, not here
         logs = {f"train/{k}": parts[k] for k in LOSS_TERMS}
-        logs["train/active_quantizers"] = float(len(out.tokens))
-        stats = out.stats
+        logs["train/active_quantizers"] = float(active)
         for i, counts in enumerate(stats.counts):
             logs[f"train/perplexity_q{i}"] = code_perplexity(counts)
             logs[f"train/usage_q{i}"] = code_usage(counts)
@@ -188,6 +216,19 @@ class RVQVAEModule(L.LightningModule):
             batch_size=batch["motion"].shape[0],
         )
         return total
+
+    def on_before_optimizer_step(self, optimizer: Any) -> None:
+        """A non-finite loss stops training before it reaches the weights: the one value read
+        back per step, after the backward (Lightning reads the logged values then too)."""
+        parts = self._last_loss
+        if parts is None or bool(torch.isfinite(parts["loss"])):
+            return
+        bad = [k for k in LOSS_TERMS if not torch.isfinite(parts[k])]
+        raise NonFiniteLossError(
+            f"training loss is not finite at step {self.global_step}: "
+            + ", ".join(f"{k}={float(parts[k])}" for k in bad)
+            + " (the last good checkpoint is untouched; lower optim.lr or enable gradient clipping)"
+        )
 
     def configure_optimizers(self):
         cfg = self.optim_cfg
@@ -281,16 +322,14 @@ class RVQVAEModule(L.LightningModule):
         keep = lengths > 0
         if not bool(keep.any()):
             return
+        kept = keep.tolist()
         batch = {
-            k: (
-                v[keep]
-                if isinstance(v, Tensor)
-                else [n for n, k_ in zip(v, keep.tolist(), strict=True) if k_]
-            )
+            k: (v[keep] if isinstance(v, Tensor) else [n for n, k_ in zip(v, kept, strict=True) if k_])
             for k, v in batch.items()
+            if isinstance(v, Tensor | list | tuple)
         }
         lengths = lengths[keep]
-        recon, out, _, parts, mask = self._forward(batch, lengths)
+        recon, stats, _, _, parts, mask = self._forward(batch, lengths)
         counts = {
             "frames": mask.sum(),
             "pairs": (mask[:, 1:] & mask[:, :-1]).sum(),
@@ -314,12 +353,9 @@ class RVQVAEModule(L.LightningModule):
         )
         if self._fid_now:
             self._accumulate_fid(motion, recon.transpose(1, 2), lengths)
-        for i, counts in enumerate(out.stats.counts):
+        for i, counts in enumerate(stats.counts):
             self._accumulate(f"counts_q{i}", counts)
-        use_mask = None if bool(mask.all()) else mask
-        update_by_depth(
-            list(self.val_mpjpe_by_depth), self.model, motion, use_mask, lengths, self.mean, self.std
-        )
+        update_by_depth(list(self.val_mpjpe_by_depth), self.model, motion, mask, lengths, self.mean, self.std)
 
     def on_validation_epoch_end(self) -> None:
         totals = self._global_sums()

@@ -1,0 +1,134 @@
+"""The training step without host synchronisation: one graph under torch.compile(fullgraph=True),
+the same numbers compiled and eager, and no value read back from the device inside it."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from motion_rvq.training.module import RVQVAEModule
+
+TINY = dict(
+    input_dim=263,
+    output_dim=263,
+    latent_dim=32,
+    hidden_dim=32,
+    num_quantizers=4,
+    num_embeddings=16,
+    quantization_dropout=0.5,
+    dead_code_threshold=2.0,  # codes die and restart within three steps
+)
+# the aten ops behind a host read: .item() / bool() / int() / float() of a tensor, and the ops
+# whose output shape depends on the data (boolean indexing, nonzero, masked_select, unique)
+HOST_READS = {
+    "_local_scalar_dense",
+    "nonzero",
+    "masked_select",
+    "_unique2",
+    "unique_consecutive",
+    "unique_dim",
+}
+
+
+class NoHostReads(TorchDispatchMode):
+    """Raises at any op that reads a device value back to the host (also in the backward)."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func.overloadpacket.__name__ in HOST_READS:
+            raise AssertionError(f"host read inside the step: {func}")
+        return func(*args, **(kwargs or {}))
+
+
+def batch(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    motion = torch.randn(4, 263, 32, generator=g)
+    mask = torch.ones(4, 32, dtype=torch.bool)
+    mask[1, 21:] = False
+    mask[3, 9:] = False
+    return motion * mask.unsqueeze(1), mask
+
+
+def initialised_module() -> RVQVAEModule:
+    """A module in training mode whose codebooks the first batch initialised (eagerly)."""
+    torch.manual_seed(0)
+    module = RVQVAEModule(model=TINY, feature_dim=263)
+    module.train()
+    module._model_step(*batch(0), num_active=4)
+    assert module.model.quantizer.ready
+    return module
+
+
+def codebook_buffers(module: RVQVAEModule) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in module.model.quantizer.state_dict().items()}
+
+
+def test_the_training_step_is_one_graph_without_a_break():
+    module = initialised_module()
+    motion, mask = batch(1)
+
+    def step(motion, mask):
+        _, total, parts, counts, restarted, _ = module._model_step(motion, mask, 3)
+        return total, parts, counts, restarted
+
+    explained = torch._dynamo.explain(step)(motion, mask)
+    assert explained.graph_break_count == 0, [b.reason for b in explained.break_reasons]
+    assert explained.graph_count == 1
+    module.model.eval()
+    explained = torch._dynamo.explain(module.model.encode_to_tokens)(motion, mask)
+    assert explained.graph_break_count == 0, [b.reason for b in explained.break_reasons]
+
+
+def test_compiled_and_eager_steps_give_the_same_outputs_gradients_and_codebooks():
+    torch._dynamo.reset()
+    eager = initialised_module()
+    compiled = copy.deepcopy(eager)
+    compiled_step = torch.compile(compiled._model_step, backend="aot_eager", fullgraph=True)
+    restarted_total = 0
+    for step, depth in enumerate((4, 2, 3), start=1):
+        motion, mask = batch(step)
+        results = []
+        for module, fn in ((eager, eager._model_step), (compiled, compiled_step)):
+            module.zero_grad()
+            torch.manual_seed(100 + step)  # the restarts' draw
+            recon, total, _, counts, restarted, active = fn(motion, mask, depth)
+            total.backward()
+            grads = {n: p.grad.clone() for n, p in module.named_parameters() if p.grad is not None}
+            results.append((recon, total, counts, restarted, active, grads, codebook_buffers(module)))
+        (r0, t0, c0, s0, a0, g0, b0), (r1, t1, c1, s1, a1, g1, b1) = results
+        assert a0 == a1 == depth
+        torch.testing.assert_close(r1, r0, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(t1, t0, rtol=1e-5, atol=1e-5)
+        assert all(torch.equal(x, y) for x, y in zip(c0, c1, strict=True))
+        assert all(torch.equal(x, y) for x, y in zip(s0, s1, strict=True))
+        restarted_total += sum(int(x) for x in s0)
+        assert g0.keys() == g1.keys() and len(g0) > 0
+        for name in g0:
+            torch.testing.assert_close(g1[name], g0[name], rtol=1e-5, atol=1e-5, msg=name)
+        for name in b0:
+            torch.testing.assert_close(b1[name].float(), b0[name].float(), rtol=1e-5, atol=1e-5, msg=name)
+    assert restarted_total > 0, "restarts should be in play"
+    motion, mask = batch(9)
+    eager.model.eval()
+    compiled.model.eval()
+    encode = torch.compile(compiled.model.encode_to_tokens, backend="aot_eager", fullgraph=True)
+    for a, b in zip(eager.model.encode_to_tokens(motion, mask), encode(motion, mask), strict=True):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("padded", [True, False])
+def test_no_value_is_read_back_to_the_host_in_the_step(padded):
+    module = initialised_module()
+    motion, mask = batch(2)
+    if not padded:
+        mask = torch.ones_like(mask)
+    depth = module.model.quantizer.draw_num_active()  # the host's decision, before the step
+    with NoHostReads():
+        _, total, _, _, _, _ = module._model_step(motion, mask, depth)
+        total.backward()
+        module.model.eval()
+        module.model.encode_to_tokens(motion, mask)
+    with pytest.raises(AssertionError, match="host read"), NoHostReads():
+        bool(total > 0)  # the guard itself works
