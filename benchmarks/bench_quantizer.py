@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable
 
 import torch
+from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
 
 from motion_rvq import ResidualVectorQuantizer
 
@@ -84,6 +85,46 @@ def interleaved_medians(
     }
 
 
+def quantizer_block_rows() -> int:
+    from motion_rvq.model.quantizer import score_block_rows
+
+    return score_block_rows(4096, CODES, torch.device("cpu"))
+
+
+def method_figures(rounds: int) -> dict[str, float]:
+    """Seconds per call of the alternatives the quantizer chooses between, at 4,096 vectors:
+    the EMA sums by index_add_ and by a one-hot matmul (K + 1 = 513 rows, one layer), and a
+    6-layer eval forward with the scores in cache-sized row blocks against one (M, K) block."""
+    import motion_rvq.model.quantizer as quantizer
+
+    x, idx = torch.randn(4096, DIM), torch.randint(0, CODES + 1, (4096,))
+    sums = torch.zeros(CODES + 1, DIM)
+    cases = {
+        f"sums_{m}": (lambda m=m: quantizer.add_code_sums_(sums, x, idx, m)) for m in quantizer.SUMS_METHODS
+    }
+    rvq = ResidualVectorQuantizer(
+        dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, quantization_dropout=0.0
+    )
+    z = torch.randn(4096 // STEPS, DIM, STEPS)
+    rvq.train()
+    rvq(z)
+    rvq.eval()
+    blocked_bytes = quantizer.SCORE_BLOCK_BYTES
+
+    def forward_with(block_bytes: int) -> Callable[[], None]:
+        def run() -> None:
+            quantizer.SCORE_BLOCK_BYTES = block_bytes
+            with torch.inference_mode():
+                rvq(z)
+            quantizer.SCORE_BLOCK_BYTES = blocked_bytes
+
+        return run
+
+    cases["scores_blocked"] = forward_with(blocked_bytes)
+    cases["scores_one_block"] = forward_with(1 << 40)
+    return {k: v for k, v in interleaved_medians(cases, rounds).items() if "@" not in k}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
@@ -128,7 +169,10 @@ def main() -> None:
         row |= {"gemm_gflops": gflops, "bound": bound}
         results[str(n)] = row
 
-    print(f"torch {torch.__version__}, {args.threads} threads; medians of {args.rounds} interleaved rounds")
+    print(
+        f"{cpu_model()}; torch {torch.__version__}, {args.threads} threads; medians of {args.rounds} "
+        "interleaved rounds"
+    )
     print(
         f"{'vectors':>8} {'case':>7} {'ours ms':>9} {'ResidualVQ ms':>14} {'speed-up':>9} {'of bound':>9} "
         f"{'bound ms':>9} {'GEMM GFLOP/s':>13}"
@@ -151,6 +195,14 @@ def main() -> None:
                 )
     for v in verdicts:
         print(v)
+    methods = method_figures(args.rounds)
+    print(
+        f"EMA sums of 4,096 vectors into 513 codes: index_add_ {methods['sums_index_add'] * 1e3:.2f} ms, "
+        f"one-hot matmul {methods['sums_one_hot'] * 1e3:.2f} ms; 6-layer encode with the scores in "
+        f"{quantizer_block_rows()}-row blocks {methods['scores_blocked'] * 1e3:.1f} ms, in one block "
+        f"{methods['scores_one_block'] * 1e3:.1f} ms"
+    )
+    results["methods"] = methods
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"torch": torch.__version__, "threads": args.threads, "results": results}, f, indent=2)

@@ -13,12 +13,17 @@ Sized to finish in under 10 minutes on one H100 with the defaults (estimated, no
    motion, TensorBoard logging every step, in bf16-mixed and in fp32 (and, with time left, in
    bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
    `--warmup` warm-up steps (data loading in `--workers` processes included).
+4. The bare step (forward with quantization dropout, loss, backward, AdamW; no Lightning loop,
+   whose logging reads values back) on a device-resident padded batch, eager and compiled
+   (model.compile's whole-step graph, one per dropout depth), bf16-mixed and fp32, under
+   `torch.cuda.set_sync_debug_mode("error")`: steps/s, and FAIL at any host synchronisation.
 
     benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR]
     python benchmarks/gpu_check.py --device cpu --steps 2 --batch 4 --bench-steps 2 --warmup 1 \
         --motions 64 --workers 0 --compile-backend eager   # a smoke run of every code path, no GPU
 
-Exit status: 0 PASS, 1 FAIL (or a training failed), 2 no CUDA device.
+Exit status: 0 PASS, 1 FAIL (a training failed, bf16 off by more than the tolerance, or a host
+synchronisation in the bare step), 2 no CUDA device.
 """
 
 from __future__ import annotations
@@ -184,6 +189,69 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
     }
 
 
+def bare_step_run(args: argparse.Namespace, precision: str, compile_backend: str | None) -> dict:
+    """The training step alone (RVQVAE forward with quantization dropout, loss, backward, AdamW),
+    outside Lightning, on a device-resident batch with padded motions, after the codebooks'
+    one-time initialisation: steps/s, and on CUDA whether it ran under
+    `torch.cuda.set_sync_debug_mode("error")`, which raises at any host synchronisation."""
+    from motion_rvq.training.module import RVQVAEModule
+
+    torch.manual_seed(args.seed)
+    device = torch.device(args.device)
+    module = RVQVAEModule(model={"input_dim": 263, "output_dim": 263}, feature_dim=263).to(device)
+    module.train()
+    if compile_backend:
+        module.compile_backend = compile_backend
+        module.configure_model()  # the step torch.compile'd whole, fullgraph, as model.compile does
+    optimizer = torch.optim.AdamW(module.parameters(), lr=2e-4)
+    g = torch.Generator(device=device).manual_seed(args.seed)
+    motion = torch.randn(args.batch, 263, args.frames, device=device, generator=g)
+    lengths = torch.randint(args.frames // 2, args.frames + 1, (args.batch,), device=device, generator=g)
+    mask = torch.arange(args.frames, device=device)[None, :] < lengths[:, None]
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed")
+
+    def step(fn) -> None:
+        depth = module.model.quantizer.draw_num_active()  # the host's draw, before the step
+        with autocast:
+            total = fn(motion, mask, depth)[1]
+        total.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    step(module._model_step)  # the codebooks' initialisation: a host decision, once, eager
+    fn = module._step_function()
+    for _ in range(args.warmup):  # compiles (one graph per dropout depth) and warms up
+        step(fn)
+    sync = "n/a (cpu)"
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+    try:
+        start = time.perf_counter()
+        for _ in range(args.sync_steps):
+            step(fn)
+        if device.type == "cuda":
+            torch.cuda.set_sync_debug_mode(0)
+            torch.cuda.synchronize()
+            sync = "none"
+        seconds = time.perf_counter() - start
+    except RuntimeError as e:
+        if device.type != "cuda" or "synchroniz" not in str(e):
+            raise
+        torch.cuda.set_sync_debug_mode(0)
+        return {"precision": precision, "compile": compile_backend or "off", "steps_per_s": float("nan"),
+                "sync": f"FOUND: {' '.join(str(e).split())[:300]}"}  # fmt: skip
+    finally:
+        if device.type == "cuda":
+            torch.cuda.set_sync_debug_mode(0)
+    return {
+        "precision": precision,
+        "compile": compile_backend or "off",
+        "steps_per_s": args.sync_steps / seconds,
+        "sync": sync,
+    }
+
+
 def quiet_lightning() -> None:
     """No start-up banners and tips from the in-process fits: the table is the output."""
     for name in ("lightning.pytorch", "lightning.fabric"):
@@ -206,6 +274,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=4, help="throughput: data loader workers")
     parser.add_argument("--warmup", type=int, default=10, help="throughput: steps left out of the timing")
     parser.add_argument("--bench-steps", type=int, default=60, help="throughput: timed steps")
+    parser.add_argument("--sync-steps", type=int, default=30, help="bare steps under the sync check")
     parser.add_argument("--compile-backend", default="inductor", help="the extra compiled throughput line")
     parser.add_argument("--no-compile", action="store_true", help="skip the compiled throughput line")
     parser.add_argument(
@@ -247,6 +316,18 @@ def main() -> int:
         rel = (bf16 - ref) / ref
         ok = abs(rel) <= args.tolerance
 
+    print(f"bare step: seed model, padded batch {args.batch} x {args.frames} frames, {args.sync_steps} steps "
+          "under set_sync_debug_mode('error')", flush=True)  # fmt: skip
+    bare = []
+    for precision in PRECISIONS:
+        for backend in [None] + ([] if args.no_compile else [args.compile_backend]):
+            try:
+                bare.append(bare_step_run(args, precision, backend))
+            except Exception as e:  # a compile failure is reported, the check goes on
+                bare.append({"precision": precision, "compile": backend or "off", "steps_per_s": float("nan"),
+                             "sync": f"failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"})  # fmt: skip
+    no_sync = all(b["sync"] in ("none", "n/a (cpu)") for b in bare)
+
     print(f"throughput: seed model, batch {args.batch} x {args.frames} frames, {args.bench_steps} steps "
           f"after {args.warmup} warm-up", flush=True)  # fmt: skip
     runs = [("bf16-mixed", None), ("32-true", None)]
@@ -279,28 +360,33 @@ def main() -> int:
         )
     if skipped:
         print(f"{'':<12} ({skipped})")
+    print(f"{'bare step':<12} {'precision':<11} {'compile':<9} {'steps/s':>8}  host syncs")
+    for b in bare:
+        print(f"{'':<12} {b['precision']:<11} {b['compile']:<9} {b['steps_per_s']:>8.2f}  {b['sync']}")
     print(f"{'quality':<12} {'precision':<11} {'status':<9} {'mpjpe mm':>8} {'wall s':>11}")
     for q in quality:
         mpjpe = q.get("val/mpjpe_mm")
         shown = f"{mpjpe:.2f}" if isinstance(mpjpe, float) else "n/a"
         print(f"{'':<12} {q['precision']:<11} {q.get('status', '?'):<9} {shown:>8} {q['wall_s']:>11.0f}")
-    verdict = "PASS" if ok else "FAIL"
+    verdict = "PASS" if ok and no_sync else "FAIL"
     diff = f"{rel:+.2%}" if rel is not None else "n/a"
     print(
-        f"{verdict}: bf16-mixed val/mpjpe_mm vs fp32 {diff} (limit +-{args.tolerance:.0%}), {args.steps} steps"
+        f"{verdict}: bf16-mixed val/mpjpe_mm vs fp32 {diff} (limit +-{args.tolerance:.0%}), {args.steps} steps; "
+        f"host synchronisation in the bare step: {'none' if no_sync else 'FOUND'}"
     )
     print(f"total {time.perf_counter() - start:.0f} s; runs and gpu_check.json in {out}")
     summary = {
         "environment": env,
         "throughput": throughput,
         "throughput_note": skipped,
+        "bare_step": bare,
         "quality": quality,
         "relative_difference": rel,
         "verdict": verdict,
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
     }
     (out / "gpu_check.json").write_text(json.dumps(summary, indent=2, default=str))
-    return 0 if ok else 1
+    return 0 if ok and no_sync else 1
 
 
 if __name__ == "__main__":

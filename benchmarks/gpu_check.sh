@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One-GPU check of motion-rvq, sized for under 10 minutes on one H100: the environment, throughput
 # of the seed model in bf16-mixed and fp32 (and compiled, with time left), and bf16-mixed vs fp32
-# quality on data=demo through the real motion-rvq-train (PASS within 2% of fp32's val/mpjpe_mm).
+# quality on data=demo through the real motion-rvq-train (PASS within 2% of fp32's val/mpjpe_mm),
+# and the bare training step, eager and compiled, bf16 and fp32, under
+# torch.cuda.set_sync_debug_mode("error") (FAIL at any host synchronisation).
 # Run from anywhere with the project's environment active (a CUDA build of torch):
 #   benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR] [overrides...]
 # Options: python benchmarks/gpu_check.py --help. Exit status: 0 PASS, 1 FAIL, 2 no CUDA device.

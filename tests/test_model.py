@@ -305,3 +305,30 @@ def test_any_power_of_two_ratio_downsamples_by_that_ratio(ratio):
     x = torch.randn(2, 12, 37)
     recon, tokens, _ = model(x)
     assert recon.shape == x.shape and tokens[0].shape == (2, -(-37 // ratio))
+
+
+def test_masked_batch_norm_closed_form_backward_equals_autograd_through_the_moments():
+    from motion_rvq.model.norm import MaskedBatchNorm1d, masked_moments
+
+    torch.manual_seed(0)
+    bn = MaskedBatchNorm1d(16)
+    bn.weight.data.uniform_(0.5, 1.5)
+    bn.bias.data.normal_()
+    bn.train()
+    x = torch.randn(5, 16, 12, requires_grad=True)
+    mask = torch.ones(5, 12, dtype=torch.bool)
+    mask[1, 7:] = False
+    mask[3, 2:] = False
+    grad = torch.randn(5, 16, 12)
+    bn(x, mask).backward(grad)
+    ref_x = x.detach().clone().requires_grad_(True)
+    w = bn.weight.detach().clone().requires_grad_(True)
+    b = bn.bias.detach().clone().requires_grad_(True)
+    m = mask.unsqueeze(1).float()
+    mean, var, _ = masked_moments(ref_x, m)
+    scale = w * torch.rsqrt(var + bn.eps)
+    y = torch.addcmul((b - mean * scale)[None, :, None], ref_x, scale[None, :, None]) * m
+    y.backward(grad)
+    torch.testing.assert_close(bn(x.detach(), mask), y.detach(), rtol=1e-5, atol=1e-5)
+    for got, want in ((x.grad, ref_x.grad), (bn.weight.grad, w.grad), (bn.bias.grad, b.grad)):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

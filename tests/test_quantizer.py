@@ -150,3 +150,44 @@ def test_row_argmax_matches_max_indices_including_ties():
     assert int(row_argmax(scores)[7]) == 100 and int(row_argmax(scores)[8]) == 40
     odd = torch.randn(50, 37)
     assert torch.equal(row_argmax(odd), odd.max(1).indices)
+
+
+def test_every_method_of_the_ema_sums_and_counts_agrees_with_the_plain_loop():
+    from motion_rvq.model.quantizer import SUMS_METHODS, add_code_sums_, code_counts
+
+    torch.manual_seed(0)
+    x = torch.randn(300, 8)
+    idx = torch.randint(0, 17, (300,))
+    idx[:5] = 16  # the padding code is summed like any other
+    plain = torch.zeros(17, 8)
+    for row, i in zip(x, idx.tolist(), strict=True):
+        plain[i] += row
+    for method in SUMS_METHODS:
+        start = torch.ones(17, 8)
+        torch.testing.assert_close(
+            add_code_sums_(start.clone(), x, idx, method), start + plain, rtol=1e-5, atol=1e-5
+        )
+    assert torch.equal(code_counts(idx, 17), torch.bincount(idx, minlength=17).float())
+
+
+def test_blocked_scores_give_the_same_codes_as_one_block():
+    import motion_rvq.model.quantizer as quantizer
+
+    torch.manual_seed(0)
+    rvq = ResidualVectorQuantizer(dim=16, num_quantizers=3, num_embeddings=64, quantization_dropout=0.0)
+    rvq.train()
+    rvq(torch.randn(8, 16, 40))
+    rvq.eval()
+    z = torch.randn(20, 16, 50)  # 1,000 steps
+    mask = torch.arange(50)[None, :] < torch.randint(1, 51, (20,))[:, None]
+    whole = rvq(z, mask)
+    saved = quantizer.SCORE_BLOCK_BYTES
+    try:
+        quantizer.SCORE_BLOCK_BYTES = 256 * 64 * 4  # blocks of 256 rows: 4 blocks, the last one short
+        assert quantizer.score_block_rows(1000, 64, z.device) == 256
+        blocked = rvq(z, mask)
+    finally:
+        quantizer.SCORE_BLOCK_BYTES = saved
+    assert all(torch.equal(a, b) for a, b in zip(whole[1], blocked[1], strict=True))
+    torch.testing.assert_close(blocked[0], whole[0], rtol=0, atol=0)
+    torch.testing.assert_close(blocked[2], whole[2], rtol=1e-6, atol=1e-7)

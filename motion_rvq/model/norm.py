@@ -44,11 +44,9 @@ class MaskedBatchNorm1d(nn.Module):
         if train and distributed.world_size() > 1:
             return self._synchronised(x, m)
         if train and m is not None:
-            mean, var, count = masked_moments(at_least_float32(x), at_least_float32(m))
+            y, mean, var, count = _MaskedBatchNorm.apply(x, m, self.weight, self.bias, self.eps)
             self._update_running_stats(mean, var, count)
-            scale = self.weight * torch.rsqrt(var + self.eps)
-            shift = self.bias - mean * scale
-            return torch.addcmul(shift[None, :, None], x, scale[None, :, None]) * m
+            return y
         if train:  # every frame real: torch's batch norm, as in eval
             self.num_batches_tracked.add_(1)
         y = F.batch_norm(
@@ -102,6 +100,64 @@ def combine_moments(counts: Tensor, means: Tensor, m2s: Tensor) -> tuple[Tensor,
     m2 = m2s.sum(0) + (counts[:, None] * (means - mean).pow(2)).sum(0)
     var = torch.where(count > 0, m2 / safe, torch.ones_like(m2))
     return mean, var, count
+
+
+def channel_sum(x: Tensor) -> Tensor:
+    """(B, C, N) -> (C,): the sum over batch and frames (twice as fast on CPU as sum(dim=(0, 2)))."""
+    return x.sum(dim=2).sum(dim=0)
+
+
+def channel_dot(a: Tensor, b: Tensor) -> Tensor:
+    """(B, C, N) x (B, C, N) -> (C,): sum over batch and frames of a * b, as one batched matmul
+    (no product tensor in memory)."""
+    batch, c, n = a.shape
+    dots = torch.bmm(a.reshape(batch * c, 1, n), b.reshape(batch * c, n, 1))
+    return dots.view(batch, c).sum(dim=0)
+
+
+class _MaskedBatchNorm(torch.autograd.Function):
+    """Masked batch norm in one process, in as few passes over the activations as it takes.
+
+    With m the (B, 1, N) mask, n = sum(m), c = (x - mean) * m and invstd = 1 / sqrt(var + eps):
+    forward y = (c * invstd * weight + bias) * m. Backward, with g = dy * m and s = weight * invstd:
+      dx = s * g - (s * sum(g) / n) * m - (s * invstd^2 * sum(g * c) / n) * c,
+      dweight = invstd * sum(g * c), dbias = sum(g)
+    (autograd through the moments gives the same, in twice the passes).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, m: Tensor, weight: Tensor, bias: Tensor, eps: float):
+        xf = at_least_float32(x)
+        mf = m.to(xf.dtype)
+        count = mf.sum()
+        n = count.clamp_min(1)
+        xm = xf * mf
+        mean = channel_sum(xm) / n
+        centred = torch.addcmul(xm, mf, -mean[None, :, None])  # (x - mean) * m
+        var = channel_dot(centred, centred) / n
+        var = torch.where(count > 0, var, torch.ones_like(var))
+        invstd = torch.rsqrt(var + eps)
+        scale = weight.to(xf.dtype) * invstd
+        y = (centred * scale[None, :, None]).add_(bias.to(xf.dtype)[None, :, None]).mul_(mf)
+        ctx.save_for_backward(centred, mf, scale, invstd, n)
+        ctx.mark_non_differentiable(mean, var, count)
+        return y.to(torch.promote_types(x.dtype, weight.dtype)), mean, var, count
+
+    @staticmethod
+    def backward(ctx, grad_y: Tensor, *_):
+        centred, mf, scale, invstd, n = ctx.saved_tensors
+        g = grad_y.to(centred.dtype) * mf
+        sum_g = channel_sum(g)
+        sum_gc = channel_dot(g, centred)
+        grad_x = None
+        if ctx.needs_input_grad[0]:
+            grad_x = g.mul_(scale[None, :, None])  # g is done with: its sums are taken
+            grad_x.addcmul_(centred, (-scale * invstd.square() * sum_gc / n)[None, :, None])
+            grad_x.addcmul_(mf, (-scale * sum_g / n)[None, :, None])
+            grad_x = grad_x.to(grad_y.dtype)
+        grad_weight = (sum_gc * invstd).to(scale.dtype) if ctx.needs_input_grad[2] else None
+        grad_bias = sum_g if ctx.needs_input_grad[3] else None
+        return grad_x, None, grad_weight, grad_bias, None
 
 
 class _SyncMaskedBatchNorm(torch.autograd.Function):

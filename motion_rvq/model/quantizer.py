@@ -74,17 +74,17 @@ def code_counts(idx: Tensor, num_codes: int) -> Tensor:
     return counts.index_add_(0, idx, torch.ones(idx.shape, dtype=torch.float32, device=idx.device))
 
 
-def code_sums(x: Tensor, idx: Tensor, num_codes: int, method: str = "index_add") -> Tensor:
-    """(num_codes, d): the sum of the rows of x (M, d) assigned to each code by idx (M,).
+def add_code_sums_(sums: Tensor, x: Tensor, idx: Tensor, method: str = "index_add") -> Tensor:
+    """sums (K, d) += the sum of the rows of x (M, d) assigned to each code by idx (M,).
 
     "index_add" scatters the rows (the fastest on CPU; on CUDA it adds with atomics, in no fixed
     order); "one_hot" is a (K, M) @ (M, d) matmul, deterministic everywhere and M K d FLOP.
     """
     if method == "index_add":
-        return x.new_zeros((num_codes, x.shape[1])).index_add_(0, idx, x)
+        return sums.index_add_(0, idx, x)
     if method == "one_hot":
-        one_hot = torch.nn.functional.one_hot(idx, num_codes).to(x.dtype)
-        return one_hot.t().mm(x)
+        one_hot = torch.nn.functional.one_hot(idx, sums.shape[0]).to(x.dtype)
+        return sums.addmm_(one_hot.t(), x)
     raise ValueError(f"sums method {method!r}: expected one of {', '.join(SUMS_METHODS)}")
 
 
@@ -359,6 +359,7 @@ def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool
     commits = [x.new_zeros(()) for _ in layers]
     rows = score_block_rows(m, k, x.device)
     compiling = torch.compiler.is_compiling()
+    sums_method = default_sums_method(x.device)
     for start in range(0, m, rows):
         stop = min(start + rows, m)
         block = r[start:stop]
@@ -373,7 +374,7 @@ def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool
                 best = best.masked_fill_(padded[start:stop], k)
             indices[i][start:stop] = best
             if sums is not None:
-                sums[i].index_add_(0, best, block)
+                add_code_sums_(sums[i], block, best, sums_method)
             if compiling:
                 block.sub_(tables[i].index_select(0, best))
             else:
