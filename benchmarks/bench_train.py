@@ -21,6 +21,7 @@ from pathlib import Path
 
 import lightning as L
 import torch
+from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
 from torch import nn
 
 from datamodules import MotionDataModule
@@ -143,6 +144,50 @@ class PartTimer(L.Callback):
         self._t["end"] = now
 
 
+def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str | None) -> dict[str, float]:
+    """Seconds per bare training step (the module's `_model_step`: forward, quantizer, loss; then
+    backward; no optimizer, no Lightning) of the seed model on one batch, interleaved: unpadded
+    (mask None: torch's BatchNorm), the same batch with 2% of its frames padded (the masked path:
+    masked BatchNorm, padded latent steps in the quantizer), and compiled with `compile_backend`
+    (unpadded) when given."""
+    torch.manual_seed(0)
+    module = RVQVAEModule(model={**SEED_MODEL, "quantization_dropout": 0.0}, feature_dim=263)
+    module.train()
+    motion = torch.randn(batch, 263, frames)
+    mask = torch.ones(batch, frames, dtype=torch.bool)
+    short = max(1, round(0.02 * batch * frames / (frames // 2)))  # 2% of the frames padded
+    mask[:short, frames // 2 :] = False
+    module._model_step(motion, mask, None)  # initialises the codebooks
+
+    def step(fn, m):
+        def run() -> None:
+            fn(motion, m, None)[1].backward()
+            module.zero_grad(set_to_none=True)
+
+        return run
+
+    cases = {"unpadded": step(module._model_step, None), "padded_2pct": step(module._model_step, mask)}
+    if compile_backend:
+        module.compile_backend = compile_backend
+        module.configure_model()
+        compiled = module._step_function()
+        start = time.perf_counter()
+        step(compiled, None)()  # compiles
+        cases["compiled"] = step(compiled, None)
+        compile_s = time.perf_counter() - start
+    samples: dict[str, list[float]] = {k: [] for k in cases}
+    names = list(cases)
+    for r in range(rounds):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            start = time.perf_counter()
+            cases[name]()
+            samples[name].append(time.perf_counter() - start)
+    out = {k: statistics.median(v) for k, v in samples.items()}
+    if compile_backend:
+        out["compile_s"] = compile_s
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=12)
@@ -151,6 +196,10 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json")
+    parser.add_argument("--rounds", type=int, default=9, help="bare steps of each kind, interleaved")
+    parser.add_argument(
+        "--compile-backend", default="inductor", help="the compiled bare step's backend ('none': skip it)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     L.seed_everything(0, verbose=False)
@@ -216,6 +265,20 @@ def main() -> None:
         f"  {'whole step':<10} {whole * 1e3:8.1f} ms -> {frames / whole:,.0f} frames/s, {bound / whole:.0%} of bound "
         f"(target 70%)"
     )
+    backend = None if args.compile_backend == "none" else args.compile_backend
+    bare = bare_step_figures(args.batch, args.frames, args.rounds, backend)
+    print(
+        f"bare step (forward + loss + backward, batch {args.batch} x {args.frames}): unpadded "
+        f"{bare['unpadded'] * 1e3:.0f} ms ({bound / bare['unpadded']:.0%} of the bound), 2% of the frames "
+        f"padded {bare['padded_2pct'] * 1e3:.0f} ms ({bare['padded_2pct'] / bare['unpadded']:.2f}x)"
+        + (
+            f", compiled ({backend}) {bare['compiled'] * 1e3:.0f} ms ({bound / bare['compiled']:.0%} of the "
+            f"bound; compiling took {bare['compile_s']:.0f} s)"
+            if backend
+            else ""
+        )
+    )
+    print(f"CPU: {cpu_model()}")
     if args.json:
         Path(args.json).write_text(
             json.dumps(
@@ -227,6 +290,7 @@ def main() -> None:
                     "whole_s": whole,
                     "frames_per_s": frames / whole,
                     "of_bound": bound / whole,
+                    "bare_step_s": bare,
                 },
                 indent=2,
             )
