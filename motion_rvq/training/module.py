@@ -38,6 +38,23 @@ VAL_TERMS = {"rec": "frames", "global": "frames", "vel": "pairs", "commit": "ste
 LOG_STEP = "step"
 # A batch's key (a Python bool, set on the host): whether any of its frames is padding.
 PADDED = "padded"
+# A validation batch's key (set on the host): its motions are those the evaluation protocol keeps.
+PROTOCOL_KEPT = "protocol_kept"
+
+
+def keep_protocol_motions(batch: dict[str, Any]) -> dict[str, Any]:
+    """The batch's motions that the evaluation protocol keeps (at least one protocol unit of
+    frames), marked as filtered (PROTOCOL_KEPT); on the host for a CPU batch."""
+    keep = protocol_lengths(batch["length"]) > 0
+    kept = keep.tolist()
+    out = {
+        k: (v[keep] if isinstance(v, Tensor) else [n for n, k_ in zip(v, kept, strict=True) if k_])
+        for k, v in batch.items()
+        if isinstance(v, Tensor | list | tuple)
+    }
+    out |= {k: v for k, v in batch.items() if k not in out}
+    out[PROTOCOL_KEPT] = True
+    return out
 
 
 class NonFiniteLossError(RuntimeError):
@@ -173,13 +190,19 @@ class RVQVAEModule(L.LightningModule):
         return self._model_step
 
     def on_before_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
-        """Whether a batch has padded frames, decided on the host before it moves to the device
-        (a batch already on the device, as resident data's, says so itself): an unpadded
-        training batch takes the unmasked path, torch's own batch norm."""
-        if isinstance(batch, dict) and PADDED not in batch:
-            mask = batch.get("mask")
-            if isinstance(mask, Tensor) and mask.device.type == "cpu":
-                batch[PADDED] = not bool(mask.all())
+        """Host decisions about a batch, taken before it moves to the device (a batch already on
+        the device, as resident data's, says so itself): whether it has padded frames (an
+        unpadded training batch takes the unmasked path, torch's own batch norm), and, for
+        validation, which motions the protocol keeps (those of at least one protocol unit)."""
+        if not isinstance(batch, dict) or not isinstance(batch.get("mask"), Tensor):
+            return batch
+        if batch["mask"].device.type != "cpu":
+            return batch
+        if PADDED not in batch:
+            batch[PADDED] = not bool(batch["mask"].all())
+        validating = self._trainer is not None and (self.trainer.validating or self.trainer.sanity_checking)
+        if validating and isinstance(batch.get("length"), Tensor) and PROTOCOL_KEPT not in batch:
+            batch = keep_protocol_motions(batch)
         return batch
 
     def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
@@ -318,17 +341,11 @@ class RVQVAEModule(L.LightningModule):
         return {k: part.view_as(v) for (k, v), part in zip(sums.items(), parts, strict=True)}
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
-        lengths = protocol_lengths(batch["length"])
-        keep = lengths > 0
-        if not bool(keep.any()):
+        if not batch.get(PROTOCOL_KEPT):  # not filtered on the host: filter here (a device read)
+            batch = keep_protocol_motions(batch)
+        if batch["motion"].shape[0] == 0:
             return
-        kept = keep.tolist()
-        batch = {
-            k: (v[keep] if isinstance(v, Tensor) else [n for n, k_ in zip(v, kept, strict=True) if k_])
-            for k, v in batch.items()
-            if isinstance(v, Tensor | list | tuple)
-        }
-        lengths = lengths[keep]
+        lengths = protocol_lengths(batch["length"])
         recon, stats, _, _, parts, mask = self._forward(batch, lengths)
         counts = {
             "frames": mask.sum(),
