@@ -318,7 +318,7 @@ class _StraightThrough(torch.autograd.Function):
     def forward(ctx, z, quantized, commit, commit_grad):
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(commit_grad)
-        return quantized.clone(), commit.clone()
+        return quantized, commit  # returned inputs: autograd gives them back as views, no copy
 
     @staticmethod
     def backward(ctx, grad_q, grad_commit):
