@@ -25,6 +25,8 @@ _LAZY = {
     "EpochRandomSampler": "datamodules.samplers",
     "LengthBucketBatchSampler": "datamodules.samplers",
     "ResumableDataLoader": "datamodules.samplers",
+    "ResidentBatches": "datamodules.resident",
+    "ResidentFeatures": "datamodules.resident",
     "compute_mean_std": "datamodules.stats",
 }
 

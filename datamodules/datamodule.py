@@ -20,6 +20,15 @@ every split that setup needs is checked before any motion is read or Mean/Std wr
 Every random choice comes from (seed, epoch, index), never from global RNG state: the same seed gives
 the same batches with any number of workers, and a run resumed mid-epoch (state_dict /
 load_state_dict) sees exactly the batches that the interrupted run had not consumed.
+
+Resident training data (`resident`, `datamodules.resident`): the train split's features sit on the
+training device as one tensor and each batch is gathered there by index arithmetic, with no loader
+workers and no host-to-device copy per step. The batches are the DataLoader path's, bitwise (under
+a distributed trainer too: each rank draws the share Lightning's DistributedSampler gives it), so
+the choice changes speed only. "auto" (the default) makes the data resident where it fits: on the
+CPU when the features are in memory (mmap=false; nothing is copied), on a CUDA device when they
+take at most RESIDENT_FREE_FRACTION of its free memory. Both modes are served; validation and test
+always use the loader.
 """
 
 from __future__ import annotations
@@ -27,20 +36,21 @@ from __future__ import annotations
 import logging
 import os
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sized
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from lightning.pytorch import LightningDataModule
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from datamodules.collate import MotionCollate
 from datamodules.dataset import MEAN_FILE, MOTION_DIR, STD_FILE, MotionDataset
 from datamodules.names import name_problem
 from datamodules.npy import MotionDataError
 from datamodules.reading import RawSplit, SplitReader, format_problems
+from datamodules.resident import ResidentBatches, ResidentFeatures
 from datamodules.samplers import (
     EpochRandomSampler,
     LengthBucketBatchSampler,
@@ -57,6 +67,7 @@ SHORT_WINDOWS = ("pad", "drop")
 BAD_FILE_POLICIES = ("error", "skip")
 BUCKET_BATCHES = 100  # mode="motion": sort by length within chunks of this many batches
 MAX_AUTO_WORKERS = 4  # num_workers="auto" uses at most this many loader processes
+RESIDENT_FREE_FRACTION = 0.5  # resident="auto" on a GPU: the features take at most this of its free memory
 _ROLES = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
 
 
@@ -87,6 +98,14 @@ def _check_int(key: str, value: Any, minimum: int, optional: bool = False) -> No
     check_int(f"data.{key}", value, minimum, optional=optional, error=MotionDataError)
 
 
+def lightning_shards_training(trainer: Any) -> bool:
+    """Whether Lightning puts a DistributedSampler into a train DataLoader under `trainer`: its data
+    connector does so when the strategy is distributed (DDP and the like, even on one device) and
+    Trainer(use_distributed_sampler=True), the default."""
+    connector = trainer._accelerator_connector
+    return bool(connector.use_distributed_sampler and connector.is_distributed)
+
+
 class MotionDataModule(LightningDataModule):
     """Batches {"motion" (B, N, D) float32 normalised, "mask" (B, N) bool, "length" (B,) long, "name"}.
 
@@ -98,8 +117,10 @@ class MotionDataModule(LightningDataModule):
     `datamodules.builders.build(builder, data_dir, **builder_kwargs)`. `drop_last` (default:
     True for windows, False for whole motions, so the bucketed epoch holds every motion) drops
     the last partial training batch. `num_workers="auto"`: `default_num_workers()`, what the
-    machine has.
-    See the module docstring for modes, length filters and determinism.
+    machine has. `resident` (True | False | "auto"): training batches gathered on the training
+    device from its copy of the train split (ResidentBatches) instead of a DataLoader; the same
+    batches either way.
+    See the module docstring for modes, length filters, resident data and determinism.
     """
 
     def __init__(
@@ -126,6 +147,7 @@ class MotionDataModule(LightningDataModule):
         pin_memory: bool = False,
         drop_last: bool | None = None,
         fps: float = 20.0,
+        resident: bool | str = "auto",
     ) -> None:
         super().__init__()
         if num_workers == "auto":
@@ -163,6 +185,12 @@ class MotionDataModule(LightningDataModule):
         if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not fps > 0:
             raise MotionDataError(f"data.fps={fps!r}: expected the motion's frame rate, a number > 0")
         self.fps = float(fps)
+        if not (isinstance(resident, bool) or resident == "auto"):
+            raise MotionDataError(
+                f"data.resident={resident!r}: expected true, false or 'auto' (resident where the train "
+                f"split fits the training device)"
+            )
+        self.resident = resident
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.builder, self.builder_kwargs = builder, dict(builder_kwargs or {})
         dim = None if feature_dim is None else int(feature_dim)
@@ -170,8 +198,9 @@ class MotionDataModule(LightningDataModule):
             self.data_dir, self.splits, dim=dim, mmap=self.mmap, on_bad_file=on_bad_file
         )
         self._datasets: dict[str, MotionDataset] = {}
-        self._train_loader: ResumableDataLoader | None = None
+        self._train_loader: ResumableDataLoader | ResidentBatches | None = None
         self._resume_state: dict[str, int] | None = None
+        self._resident: ResidentFeatures | None = None  # the train features on the device, once made
 
     # ------------------------------------------------------------------ public properties
 
@@ -247,24 +276,64 @@ class MotionDataModule(LightningDataModule):
                 stacklevel=2,
             )
 
-    def train_dataloader(self) -> ResumableDataLoader:
+    def train_dataloader(self) -> ResumableDataLoader | ResidentBatches:
+        """The train batches: ResidentBatches when `resident` says so (see `resident_device`),
+        else a ResumableDataLoader; the same batches either way."""
         dataset = self.dataset("train")
-        bucket = BUCKET_BATCHES * self.batch_size if self.mode == "motion" else None
-        sampler = LengthBucketBatchSampler(
-            EpochRandomSampler(len(dataset), seed=self.seed),
-            self.batch_size,
-            drop_last=self.drop_last and len(dataset) >= self.batch_size,  # never an empty epoch
-            lengths=dataset.item_lengths,
-            bucket_size=bucket,
-            shuffle=True,
-            seed=self.seed,
-        )
-        loader = ResumableDataLoader(dataset, batch_sampler=sampler, **self._loader_kwargs())
+        device = self.resident_device()
+        loader: ResumableDataLoader | ResidentBatches
+        if device is None:
+            sampler = self._train_batch_sampler(dataset, EpochRandomSampler(len(dataset), seed=self.seed))
+            loader = ResumableDataLoader(dataset, batch_sampler=sampler, **self._loader_kwargs())
+        else:
+            sampler = self._train_batch_sampler(dataset, self._resident_order(dataset))
+            loader = ResidentBatches(dataset, sampler, self._resident_features(device), self.pad_multiple)
         if self._resume_state is not None:
             loader.load_state_dict(self._resume_state)
             self._resume_state = None
         self._train_loader = loader
         return loader
+
+    def resident_device(self) -> torch.device | None:
+        """Where the train batches are gathered from resident features, or None for the DataLoader.
+
+        The training device is the trainer's root device (the CPU without a trainer). resident=True:
+        there; False: None; "auto": there if the features fit (see the module docstring). Under
+        Trainer(overfit_batches=...) always None: Lightning rewrites the loader's sampler then,
+        which it cannot do to resident batches.
+        """
+        trainer = self.trainer
+        device = torch.device("cpu") if trainer is None else trainer.strategy.root_device
+        if self.resident is False:
+            return None
+        if trainer is not None and trainer.overfit_batches:
+            log.info(
+                "data.resident=%s: the DataLoader path, as Trainer(overfit_batches) needs", self.resident
+            )
+            return None
+        if self.resident is True or (self._resident is not None and self._resident.device == device):
+            return device  # asked for, or already there (its memory no longer counts as free)
+        needed = ResidentFeatures.bytes_needed(self.dataset("train"), self.feature_dim)
+        if device.type == "cpu":
+            fits, why = not self.mmap, "data.mmap=true keeps the features out of memory"
+        elif device.type == "cuda":
+            free = torch.cuda.mem_get_info(device)[0]
+            fits = needed <= RESIDENT_FREE_FRACTION * free
+            why = f"more than {RESIDENT_FREE_FRACTION:.0%} of the {free / 1e9:.2f} GB free on {device}"
+        else:
+            fits, why = False, f"no free-memory query for {device.type} devices"
+        if fits:
+            log.info(
+                "data.resident=auto: train batches gathered on %s (%.2f GB of features)", device, needed / 1e9
+            )
+            return device
+        log.info(
+            "data.resident=auto: the DataLoader path (%.2f GB of features: %s); data.resident=true forces "
+            "resident batches",
+            needed / 1e9,
+            why,
+        )
+        return None
 
     def val_dataloader(self) -> DataLoader:
         return self._eval_loader("val")
@@ -305,6 +374,33 @@ class MotionDataModule(LightningDataModule):
             raise MotionDataError(
                 f"{self.data_dir / MOTION_DIR} not found: expected the motion files as {MOTION_DIR}/<name>.npy"
             )
+
+    def _train_batch_sampler(self, dataset: MotionDataset, order: Sampler[int]) -> LengthBucketBatchSampler:
+        """The epoch's batches, cut from the permutation `order` draws."""
+        return LengthBucketBatchSampler(
+            order,
+            self.batch_size,
+            drop_last=self.drop_last and len(dataset) >= self.batch_size,  # never an empty epoch
+            lengths=dataset.item_lengths,
+            bucket_size=BUCKET_BATCHES * self.batch_size if self.mode == "motion" else None,
+            shuffle=True,
+            seed=self.seed,
+        )
+
+    def _resident_order(self, dataset: Sized) -> Sampler[int]:
+        """The permutation of the resident batches: the one the DataLoader path ends up with, i.e.
+        under a sharding trainer the DistributedSampler that Lightning swaps in for the loader's
+        EpochRandomSampler (this rank's share, shuffled with the seed Lightning gives it)."""
+        trainer = self.trainer
+        if trainer is not None and lightning_shards_training(trainer):
+            seed = int(os.getenv("PL_GLOBAL_SEED", 0))  # what Lightning seeds its DistributedSampler with
+            return DistributedSampler(dataset, shuffle=True, seed=seed, **trainer.distributed_sampler_kwargs)
+        return EpochRandomSampler(len(dataset), seed=self.seed)
+
+    def _resident_features(self, device: torch.device) -> ResidentFeatures:
+        if self._resident is None or self._resident.device != device:
+            self._resident = ResidentFeatures.of(self.dataset("train"), device, self.feature_dim)
+        return self._resident
 
     def _make_dataset(self, role: str, raw: RawSplit) -> MotionDataset:
         """Normalise a split and apply the length filters."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -77,14 +77,31 @@ def read_split(data_dir: Path, split: str) -> list[str]:
 
 
 class InMemoryFeatures:
-    """Every motion in one (F, D) float32 tensor, motion i at rows offsets[i]:offsets[i + 1].
+    """Every motion in one (F + 1, D) float32 tensor, motion i at rows offsets[i]:offsets[i + 1],
+    then one row of zeros (row F = offsets[-1], `padding_row`), which resident batches gather
+    for padded frames.
 
-    Filled raw, then normalised in place once with `normalise_`. A torch tensor (not a NumPy
-    array) so that spawned worker processes receive it through shared memory, not as a copy.
+    Filled raw, then normalised in place once with `normalise_` (the zero row stays zero). A
+    torch tensor (not a NumPy array) so that spawned worker processes receive it through shared
+    memory, not as a copy. `features` may come without the zero row (F rows): it is then appended,
+    at the cost of one copy.
     """
 
     def __init__(self, features: Tensor, offsets: np.ndarray) -> None:
+        offsets = np.asarray(offsets, dtype=np.int64)
+        if len(features) == offsets[-1]:
+            features = torch.cat([features, features.new_zeros(1, features.shape[1])])
+        if len(features) != offsets[-1] + 1 or bool(features[-1].any()):
+            raise ValueError(
+                f"features of {len(features)} rows for motions ending at row {offsets[-1]}: expected "
+                f"{offsets[-1]} rows, or {offsets[-1] + 1} with the last all zero"
+            )
         self.features, self.offsets, self.normalised = features, offsets, False
+
+    @property
+    def padding_row(self) -> int:
+        """The row of zeros after the last motion."""
+        return int(self.offsets[-1])
 
     def __len__(self) -> int:
         return len(self.offsets) - 1
@@ -167,7 +184,7 @@ def read_features(
                 problems.append((f.path, problem))
         return MemmapFeatures([f.path for f in good]), good, problems
     dim = files[0].dim if files else 0
-    buffer = torch.empty(sum(f.length for f in files), dim, dtype=torch.float32)
+    buffer = torch.empty(sum(f.length for f in files) + 1, dim, dtype=torch.float32)  # + the zero row
     view, offsets, pos = buffer.numpy(), [0], 0
     for f in files:
         try:
@@ -185,7 +202,8 @@ def read_features(
         pos += f.length
         offsets.append(pos)
         good.append(f)
-    features = buffer[:pos] if pos == len(buffer) else buffer[:pos].clone()
+    buffer[pos] = 0.0  # the padding row, after the last good motion
+    features = buffer if pos + 1 == len(buffer) else buffer[: pos + 1].clone()
     return InMemoryFeatures(features, np.asarray(offsets, dtype=np.int64)), good, problems
 
 
@@ -196,9 +214,11 @@ def _changed_problem(x: np.ndarray, f: MotionFile) -> str | None:
 
 
 _MASK64 = (1 << 64) - 1
+IntOrArray = TypeVar("IntOrArray", int, np.ndarray)
 
 
-def _splitmix64(x: int) -> int:
+def _splitmix64(x: IntOrArray) -> IntOrArray:
+    """SplitMix64's finaliser, on a Python int or element-wise on a uint64 array (which wraps mod 2**64)."""
     x = (x + 0x9E3779B97F4A7C15) & _MASK64
     x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
     x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _MASK64
@@ -207,7 +227,17 @@ def _splitmix64(x: int) -> int:
 
 def crop_start(seed: int, epoch: int, index: int, span: int) -> int:
     """A start in [0, span), a pure function of (seed, epoch, index): no global RNG, any worker."""
-    return _splitmix64(_splitmix64(_splitmix64(seed & _MASK64) ^ epoch) ^ index) % span
+    return _splitmix64(_epoch_key(seed, epoch) ^ index) % span
+
+
+def crop_starts(seed: int, epoch: int, indices: np.ndarray, spans: np.ndarray) -> np.ndarray:
+    """`crop_start` of many items at once: (n,) int64, element k = crop_start(seed, epoch, indices[k], spans[k])."""
+    mixed = _splitmix64(np.asarray(indices, dtype=np.uint64) ^ np.uint64(_epoch_key(seed, epoch)))
+    return (mixed % np.asarray(spans, dtype=np.uint64)).astype(np.int64)
+
+
+def _epoch_key(seed: int, epoch: int) -> int:
+    return _splitmix64(_splitmix64(seed & _MASK64) ^ epoch)
 
 
 class MotionDataset(Dataset):
@@ -252,3 +282,12 @@ class MotionDataset(Dataset):
         )
         motion = self.features.frames(int(self.rows[index]), start, start + length)
         return {"motion": motion, "length": length, "name": self.names[index]}
+
+    def item_starts(self, indices: np.ndarray, epoch: int) -> np.ndarray:
+        """(n,) int64: the frame of its motion where each item `(index, epoch)` of `indices` (n,)
+        begins, as `__getitem__` crops it (0 for a whole motion or without `random_crop`)."""
+        indices = np.asarray(indices, dtype=np.int64)
+        if not self.random_crop:
+            return np.zeros(len(indices), dtype=np.int64)
+        spans = self.lengths[indices] - self.item_lengths[indices] + 1  # 1: the whole motion, start 0
+        return crop_starts(self.seed, epoch, indices, spans)

@@ -133,12 +133,18 @@ class LengthBucketBatchSampler(BatchSampler):
         pending = self._pending
         return pending["batches"] if pending is not None and pending["epoch"] == epoch else 0
 
-    def __iter__(self) -> Iterator[list[ItemKey]]:
+    def start_epoch(self) -> tuple[int, int, list[np.ndarray]]:
+        """Begin iterating the current epoch: (epoch, batches skipped, the batches still to yield).
+        A loaded state is used up; `state_dict` then counts from the batches skipped."""
         epoch = self.epoch
         skip = self.resume_point(epoch)
         self._pending = None
         self._progress = {"epoch": epoch, "batches": skip}
-        for batch in self.epoch_batches(epoch)[skip:]:
+        return epoch, skip, self.epoch_batches(epoch)[skip:]
+
+    def __iter__(self) -> Iterator[list[ItemKey]]:
+        epoch, _, batches = self.start_epoch()
+        for batch in batches:
             self._progress["batches"] += 1
             yield [(int(i), epoch) for i in batch]
 

@@ -58,7 +58,9 @@ def normalised(root: Path, name: str) -> np.ndarray:
 
 
 def make_dm(root: Path, **kwargs) -> MotionDataModule:
+    """The DataLoader path unless told otherwise (tests/test_resident.py holds resident batches to it)."""
     kwargs.setdefault("batch_size", 4)
+    kwargs.setdefault("resident", False)
     return MotionDataModule(data_dir=root, **kwargs)
 
 

@@ -17,4 +17,7 @@ drop_longer_than: 199
 pad_multiple: ${model.downsampling_ratio}
 seed: ${seed}
 mmap: false                  # true: read motions from memory-mapped files instead of RAM (~4.3 GB)
+resident: auto               # train split on the training device where it fits (<= half the free GPU
+                             # memory), batches gathered there: the loader's batches, without workers;
+                             # true / false: always / never
 on_bad_file: error

@@ -18,4 +18,6 @@ drop_longer_than: 199
 pad_multiple: ${model.downsampling_ratio}
 seed: ${seed}
 mmap: false
+resident: auto               # train split on the training device where it fits, batches gathered there
+                             # (the loader's batches, without workers); true / false: always / never
 on_bad_file: error

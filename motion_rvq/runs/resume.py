@@ -25,6 +25,7 @@ RESUMABLE_OVERRIDES = (
     "callbacks.extra",
     "model.compile",
     "data.num_workers",
+    "data.resident",
     "callbacks.progress_bar",
     "eval_train_split",
     "ddp_timeout_s",

@@ -50,7 +50,7 @@ if TYPE_CHECKING:
 STUDY_FILE = "study.db"
 BEST_FILE = "best_trial.yaml"
 # Overrides that may change when a search is run again: they change how trials run, not what they measure.
-MAY_CHANGE = ("launcher", "callbacks.progress_bar", "data.num_workers", "model.compile")
+MAY_CHANGE = ("launcher", "callbacks.progress_bar", "data.num_workers", "data.resident", "model.compile")
 NOT_IN_BEST_COMMAND = ("hparams_search", "launcher")  # the best trial's command is one run
 
 

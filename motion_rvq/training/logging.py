@@ -27,6 +27,7 @@ BOOKKEEPING = (
     "data.data_dir",
     "data.num_workers",
     "data.mmap",
+    "data.resident",
     "data.on_bad_file",
     "model.compile",
 )

@@ -14,6 +14,7 @@ import lightning as L
 import torch
 from torch import Tensor
 
+from datamodules.resident import PADDED  # a batch's host-set key: whether any frame is padding
 from motion_rvq.config.schema import LossConfig, ModelConfig, OptimConfig, build, compile_backend
 from motion_rvq.evaluator import EMBED_DIM
 from motion_rvq.fid import FID_KEY, embedding_sums, frechet_distance, stats_from_sums
@@ -36,8 +37,6 @@ VAL_TERMS = {"rec": "frames", "global": "frames", "vel": "pairs", "commit": "ste
 # scalar): the optimizer steps done when they were measured, the number checkpoints and images
 # carry too. Validation at step 5 is the model after 5 updates; so is train/loss at step 5.
 LOG_STEP = "step"
-# A batch's key (a Python bool, set on the host): whether any of its frames is padding.
-PADDED = "padded"
 # A validation batch's key (set on the host): its motions are those the evaluation protocol keeps.
 PROTOCOL_KEPT = "protocol_kept"
 
