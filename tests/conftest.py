@@ -1,5 +1,6 @@
 """Shared test fixtures: seeds, the session's data directory, the console scripts as a user runs
-them, the tiny training overrides and config composition.
+them, the tiny training overrides, config composition and the tiny runs that several modules
+read (trained once per session: tests/shared_runs.py).
 
 Data: every test runs with MOTION_RVQ_DATA_DIR set to one directory under pytest's temporary
 directory for the session (built data is shared by the session's tests, since building the demo
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shared_runs import smoke_run, smoke_sweep  # noqa: F401 (fixtures: pytest finds them here)
 
 REPO = Path(__file__).resolve().parent.parent
 

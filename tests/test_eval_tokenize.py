@@ -1,4 +1,5 @@
-"""motion-rvq-eval and motion-rvq-tokenize on a real tiny checkpoint, trained once in a subprocess."""
+"""motion-rvq-eval and motion-rvq-tokenize on a real tiny checkpoint: the last.ckpt of the session's
+smoke run (tests/shared_runs.py), evaluated and tokenized once in subprocesses."""
 
 from __future__ import annotations
 
@@ -13,9 +14,8 @@ import torch
 
 
 @pytest.fixture(scope="module")
-def trained(commands, tiny_training, data_cache) -> dict[str, Path]:
-    train = commands("motion-rvq-train", *tiny_training, "trainer.max_steps=6")
-    ckpt = train.run_dir / "checkpoints" / "last.ckpt"
+def trained(commands, smoke_run, data_cache) -> dict[str, Path]:
+    ckpt = smoke_run[1] / "checkpoints" / "last.ckpt"
     evaluated = commands("motion-rvq-eval", "data=synthetic", f"ckpt_path={ckpt}", "repeats=3")
     tokens = commands("motion-rvq-tokenize", "data=synthetic", f"ckpt_path={ckpt}", "out_dir=tokens")
     return {"data": data_cache, "ckpt": ckpt, "eval": evaluated.run_dir, "tokens": tokens.cwd / "tokens"}

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from shared_runs import SMOKE_EVERY, copy_run
 
 from motion_rvq.cli.common import CONFIG_DIR
 from motion_rvq.config.checks import check_overrides, validate_config
@@ -28,7 +29,6 @@ from motion_rvq.training.checkpoints import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
-NO_SUMMARY = ["callbacks.num_render_motions=1", "trainer.enable_model_summary=false"]
 
 
 def last_line(proc) -> str:
@@ -43,17 +43,10 @@ def composed(compose):
 
 
 @pytest.fixture(scope="module")
-def run(commands, tiny_training) -> Path:
-    """A real tiny run of 20 steps with checkpoints every 10 (last, previous and best)."""
-    ran = commands(
-        "motion-rvq-train",
-        *tiny_training,
-        *NO_SUMMARY,
-        "trainer.max_steps=20",
-        "trainer.val_check_interval=10",
-        "callbacks.checkpoint.every_n_train_steps=10",
-    )
-    return ran.run_dir
+def run(smoke_run) -> Path:
+    """The session's smoke run (tests/shared_runs.py, read-only): 7 steps with checkpoints every
+    SMOKE_EVERY (5): last, previous and best."""
+    return smoke_run[1]
 
 
 # ------------------------------------------------------------------------------- configs
@@ -234,7 +227,7 @@ def test_resume_falls_back_to_the_newest_good_checkpoint_only_when_asked(run, tm
     ckpts = tmp_path / "checkpoints"
     shutil.copytree(run / "checkpoints", ckpts)
     assert {p.name for p in ckpts.glob("*.ckpt")} >= {"last.ckpt", "previous.ckpt"}
-    assert load_checkpoint(ckpts / "previous.ckpt")["global_step"] == 10
+    assert load_checkpoint(ckpts / "previous.ckpt")["global_step"] == SMOKE_EVERY
     assert choose_resume_checkpoint(ckpts) == (ckpts / "last.ckpt", [])
     (ckpts / "last.ckpt").write_bytes((ckpts / "last.ckpt").read_bytes()[:500])
     with pytest.raises(CheckpointError, match=r"last.ckpt cannot be read.*resume_fallback=true resumes"):
@@ -250,20 +243,16 @@ def test_resume_falls_back_to_the_newest_good_checkpoint_only_when_asked(run, tm
 
 
 def test_resume_with_a_corrupted_last_checkpoint_and_fallback(run, commands, tmp_path):
-    import shutil
-
-    copy = tmp_path / "run"
-    shutil.copytree(run, copy)
-    (copy / "config.yaml").write_text((copy / "config.yaml").read_text().replace(str(run), str(copy)))
+    copy = copy_run(run, tmp_path / "run")
     last = copy / "checkpoints" / "last.ckpt"
     last.write_bytes(last.read_bytes()[:1000])
-    proc = commands("motion-rvq-train", f"resume={copy}", "trainer.max_steps=30", check=False)
+    proc = commands("motion-rvq-train", f"resume={copy}", "trainer.max_steps=12", check=False)
     assert proc.returncode == 1
     assert "last.ckpt cannot be read" in last_line(proc) and "resume_fallback=true" in last_line(proc)
-    proc = commands("motion-rvq-train", f"resume={copy}", "trainer.max_steps=30", "resume_fallback=true")
+    proc = commands("motion-rvq-train", f"resume={copy}", "trainer.max_steps=12", "resume_fallback=true")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "resume_fallback: resuming from" in proc.stdout + proc.stderr
-    assert load_checkpoint(last)["global_step"] == 30
+    assert load_checkpoint(last)["global_step"] == 12
     assert (copy / "checkpoints" / "last.ckpt.bad").is_file()  # kept for inspection, never a candidate
     # TensorBoard: the steps past the resumed one that the first session logged are purged
     from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
@@ -271,7 +260,7 @@ def test_resume_with_a_corrupted_last_checkpoint_and_fallback(run, commands, tmp
     tb = EventMultiplexer().AddRunsFromDirectory(str(copy / "tensorboard"))
     tb.Reload()
     steps = [e.step for run in tb.Runs() for e in tb.Scalars(run, "train/loss")] if tb.Runs() else []
-    assert sorted(steps) == list(range(30)), steps
+    assert sorted(steps) == list(range(12)), steps
 
 
 # --------------------------------------------------------------------------- weights_only
@@ -303,13 +292,13 @@ def test_every_checkpoint_load_uses_weights_only():
 @pytest.mark.slow
 def test_fault_injection_suite(tmp_path):
     """3 SIGKILLs of one real run (one during a step, one during a validation, one between a
-    checkpoint's write and its rename), resumed after each, and a SIGTERM, a bad config and 60
-    malformed motion files: a shorter draw of benchmarks/fault_injection.py, whose full draw the
-    README reports (the bad checkpoints are the tests above)."""
+    checkpoint's write and its rename), resumed after each, and a SIGTERM and 60 malformed motion
+    files: a shorter draw of benchmarks/fault_injection.py, whose full draw the README reports
+    (the bad configs and checkpoints are the tests above)."""
     out = tmp_path / "faults.json"
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "fault_injection.py"), "--kills", "3", "--kills-per-run", "3",
-         "--npy", "60", "--bad-configs", "1", "--no-checkpoints", "--json", str(out)],
+         "--npy", "60", "--bad-configs", "0", "--no-checkpoints", "--json", str(out)],
         capture_output=True, text=True, timeout=1200,
     )  # fmt: skip
     assert out.is_file(), proc.stdout[-3000:] + proc.stderr[-3000:]

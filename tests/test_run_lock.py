@@ -23,7 +23,7 @@ import pytest
 from motion_rvq.runs.lock import RUN_LOCK, STALE_AFTER_S, RunDirLocked, RunLock, own_file, read_holder
 from motion_rvq.training.checkpoints import load_checkpoint, no_space_left
 
-QUICK = ["callbacks.num_render_motions=1", "trainer.enable_model_summary=false", "eval_train_split=false"]
+QUICK = ["callbacks.num_render_motions=0", "trainer.enable_model_summary=false", "eval_train_split=false"]
 
 
 def last_line(text: str) -> str:

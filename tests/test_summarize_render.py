@@ -12,21 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
+from shared_runs import copy_run
 
 from datamodules.synthetic import generate_motion
 from motion_rvq.cli.render import main as render_main
 from motion_rvq.cli.summarize import main as summarize_main
 from motion_rvq.features import joints_to_features
-
-TINY = [
-    "data=synthetic",
-    "model.latent_dim=32",
-    "model.hidden_dim=64",
-    "data.batch_size=16",
-    "callbacks.progress_bar=none",
-    "trainer.max_steps=2",
-    "data.builder_kwargs.num_motions=24",
-]
 
 
 def write_job(sweep: Path, num: int, overrides: list[str], metrics: dict | None) -> Path:
@@ -127,15 +118,11 @@ def test_summarize_imports_nothing_of_the_model_or_torch():
     assert out.strip() == "[]"
 
 
-@pytest.fixture(scope="module")
-def real_sweep(commands, tmp_path_factory) -> Path:
-    """A real two-job sweep through the training command (num_quantizers=1,2), on a synthetic set
-    of its own size, so in a data directory of its own."""
-    root = tmp_path_factory.mktemp("real")
-    sweep = root / "sweep"
-    env = {"MOTION_RVQ_DATA_DIR": str(root / "data")}
-    commands("motion-rvq-train", "-m", *TINY, "model.num_quantizers=1,2", f"hydra.sweep.dir={sweep}", env=env)
-    return sweep
+@pytest.fixture
+def real_sweep(smoke_sweep, tmp_path) -> Path:
+    """A copy of the session's real two-job sweep through the training command (smoke_sweep,
+    tests/shared_runs.py: model.num_quantizers=1,2), for the summary to write into."""
+    return copy_run(smoke_sweep[1], tmp_path / "sweep")
 
 
 def test_a_real_sweep_is_summarised_end_to_end(real_sweep, commands):
@@ -218,11 +205,11 @@ def test_a_file_that_is_not_npy_is_named(tmp_path, capsys):
     assert f"--features {tmp_path / 'x.npy'}: not a readable .npy" in capsys.readouterr().err
 
 
-def test_ground_truth_beside_reconstruction_and_decoded_tokens(real_sweep, tmp_path):
+def test_ground_truth_beside_reconstruction_and_decoded_tokens(smoke_sweep, data_cache, tmp_path):
     from motion_rvq import inference  # the project's own module: a broken import fails the test
 
-    ckpt = real_sweep / "1" / "checkpoints" / "last.ckpt"
-    data_dir = real_sweep.parent / "data" / "synthetic"
+    ckpt = smoke_sweep[1] / "1" / "checkpoints" / "last.ckpt"
+    data_dir = data_cache / "synthetic"
     name = (data_dir / "val.txt").read_text().split()[0]
     short_dir = tmp_path / "short"  # a dataset layout holding the first 20 frames, to render fast
     (short_dir / "new_joint_vecs").mkdir(parents=True)

@@ -6,8 +6,15 @@ import json
 from pathlib import Path
 
 import pytest
+from shared_runs import copy_run
 
-TINY = ["debug=smoke", "callbacks.progress_bar=none"]
+# no validation pictures and no train-split figure: nothing here reads them
+TINY = [
+    "debug=smoke",
+    "callbacks.progress_bar=none",
+    "callbacks.num_render_motions=0",
+    "eval_train_split=false",
+]
 
 
 def sweep_args(sweep_dir: Path, *overrides: str) -> list[str]:
@@ -26,12 +33,20 @@ def statuses(sweep_dir: Path) -> dict[str, dict]:
     return {p.parent.name: json.loads(p.read_text()) for p in sorted(sweep_dir.glob("*/metrics.json"))}
 
 
-def test_a_2x2_sweep_leaves_four_completed_job_dirs(tmp_path, sweep):
-    proc = sweep(
-        tmp_path / "sw", "trainer.max_steps=4", "model.num_quantizers=1,2", "model.num_embeddings=16,32"
-    )
+GRID = ("trainer.max_steps=4", "model.num_quantizers=1,2", "model.num_embeddings=16,32")
+
+
+@pytest.fixture(scope="module")
+def grid(sweep, tmp_path_factory):
+    """(the finished 2x2 sweep of GRID, its sweep directory): read it, never write into it."""
+    sweep_dir = tmp_path_factory.mktemp("grid") / "sw"
+    return sweep(sweep_dir, *GRID), sweep_dir
+
+
+def test_a_2x2_sweep_leaves_four_completed_job_dirs(grid):
+    proc, sweep_dir = grid
     assert proc.returncode == 0, proc.stderr[-2000:]
-    jobs = statuses(tmp_path / "sw")
+    jobs = statuses(sweep_dir)
     assert sorted(jobs) == ["0", "1", "2", "3"]
     assert all(m["status"] == "completed" and m["step"] == 4 for m in jobs.values())
     assert "4 of 4 jobs completed" in proc.stdout
@@ -52,8 +67,8 @@ def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinish
 ):
     sw = tmp_path / "sw"
     args = (
-        "trainer.max_steps=40",
-        "trainer.val_check_interval=20",
+        "trainer.max_steps=20",
+        "trainer.val_check_interval=10",
         "callbacks.checkpoint.every_n_train_steps=2",
         "model.num_quantizers=1,2",
     )
@@ -71,15 +86,15 @@ def test_an_interrupted_sweep_rerun_skips_finished_jobs_and_resumes_the_unfinish
     assert "resuming the unfinished job" in again.stdout
     assert (sw / "0" / "metrics.json").stat().st_mtime_ns == done_mtime  # not redone
     final = statuses(sw)
-    assert final["1"]["status"] == "completed" and final["1"]["step"] == 40
+    assert final["1"]["status"] == "completed" and final["1"]["step"] == 20
 
 
-def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, sweep):
-    sw = tmp_path / "sw"
-    first = sweep(sw, "trainer.max_steps=3", "model.num_embeddings=16")
+def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, sweep, grid):
+    first, grid_dir = grid  # job 0: model.num_quantizers=1, model.num_embeddings=16
     assert first.returncode == 0, first.stderr[-2000:]
+    sw = copy_run(grid_dir, tmp_path / "sw")
     before = (sw / "0" / "checkpoints" / "last.ckpt").read_bytes()
-    other = sweep(sw, "trainer.max_steps=3", "model.num_embeddings=32")
+    other = sweep(sw, "trainer.max_steps=4", "model.num_quantizers=1", "model.num_embeddings=32")
     assert other.returncode != 0
     assert "already holds a run of another config" in other.stderr
     assert "model.num_embeddings: saved 16, given 32" in other.stderr

@@ -8,15 +8,18 @@ from pathlib import Path
 
 import pytest
 import torch
+from shared_runs import SMOKE_RUN, copy_run
 
 
 @pytest.fixture(scope="module")
 def train(commands, tiny_training):
     """train(*overrides, steps=12, check=True, cwd=None) -> the finished `motion-rvq-train` run,
-    tiny, from an empty directory (`.run_dir` is where it wrote)."""
+    tiny, from an empty directory (`.run_dir` is where it wrote); no validation pictures and no
+    train-split figure, which these tests do not read (the smoke run has both)."""
 
     def run(*overrides: str, steps: int = 12, check: bool = True, cwd: Path | None = None):
-        tiny = [*tiny_training, "callbacks.num_render_motions=1", f"trainer.max_steps={steps}"]
+        quick = ["callbacks.num_render_motions=0", "eval_train_split=false"]
+        tiny = [*tiny_training, *quick, f"trainer.max_steps={steps}"]
         return commands("motion-rvq-train", *tiny, *overrides, check=check, cwd=cwd)
 
     return run
@@ -48,19 +51,14 @@ def scalar_tags(run_dir: Path) -> tuple[set[str], set[str], set[str], set[str]]:
     return scalars, images, histograms, plugins
 
 
-@pytest.fixture(scope="module")
-def smoke(train):
-    ran = train("trainer.val_check_interval=6", "callbacks.checkpoint.every_n_train_steps=6", steps=12)
-    return ran.run_dir, ran
-
-
-def test_a_smoke_training_writes_checkpoints_tensorboard_and_metrics(smoke):
-    run, proc = smoke
+def test_a_smoke_training_writes_checkpoints_tensorboard_and_metrics(smoke_run):
+    proc, run = smoke_run
     assert (run / "checkpoints" / "last.ckpt").is_file()
     assert glob.glob(str(run / "checkpoints" / "best-step*.ckpt"))
     m = metrics(run)
-    assert m["status"] == "completed" and m["step"] == 12
-    for key in ("val/mpjpe_mm", "val/rec", "val/perplexity_q0", "val/usage_q5", "train/loss"):
+    assert m["status"] == "completed" and m["step"] == 7
+    for key in ("val/mpjpe_mm", "val/rec", "val/perplexity_q0", "val/usage_q5", "train/loss",
+                "train_split/mpjpe_mm"):  # fmt: skip
         assert isinstance(m[key], float), key
     assert 0 <= m["val/usage_q0"] <= 1
     assert (run / "config.yaml").is_file() and (run / ".hydra" / "config.yaml").is_file()
@@ -68,8 +66,8 @@ def test_a_smoke_training_writes_checkpoints_tensorboard_and_metrics(smoke):
     assert "val/mpjpe_mm" in out and str(run / "checkpoints") in out and str(run / "tensorboard") in out
 
 
-def test_tensorboard_has_every_fixed_tag_histograms_image_and_hparams(smoke):
-    run, _ = smoke
+def test_tensorboard_has_every_fixed_tag_histograms_image_and_hparams(smoke_run):
+    _, run = smoke_run
     scalars, images, histograms, hparams = scalar_tags(run)
     need = {
         "train/loss",
@@ -95,8 +93,8 @@ def test_tensorboard_has_every_fixed_tag_histograms_image_and_hparams(smoke):
     assert {"_hparams_/experiment", "_hparams_/session_start_info"} <= hparams  # the HPARAMS tab has this run
 
 
-def test_every_checkpoint_loads_with_weights_only(smoke):
-    run, _ = smoke
+def test_every_checkpoint_loads_with_weights_only(smoke_run):
+    _, run = smoke_run
     paths = list((run / "checkpoints").glob("*.ckpt"))
     assert len(paths) >= 2
     for path in paths:
@@ -123,22 +121,22 @@ def assert_same_run(a: Path, b: Path) -> None:
 
 @pytest.fixture(scope="module")
 def straight_run(train) -> Path:
-    """An uninterrupted tiny run of 24 steps, the reference of the resumed ones."""
-    return train(steps=24).run_dir
+    """An uninterrupted tiny run of 12 steps, the reference of the resumed ones."""
+    return train(steps=12).run_dir
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("first_steps", [16, 10])  # the end of an epoch (4 batches each) and mid-epoch
+@pytest.mark.parametrize("first_steps", [8, 6])  # the end of an epoch (4 batches each) and mid-epoch
 def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, straight_run, first_steps):
     straight = straight_run
     first = train(steps=first_steps).run_dir
-    resumed = train(f"ckpt_path={first / 'checkpoints' / 'last.ckpt'}", steps=24).run_dir
+    resumed = train(f"ckpt_path={first / 'checkpoints' / 'last.ckpt'}", steps=12).run_dir
     assert_same_run(straight, resumed)
 
 
 @pytest.mark.slow
-def test_resume_continues_in_the_run_dir_with_its_saved_config(train, commands):
-    run = train("seed=3", steps=8).run_dir
+def test_resume_continues_in_the_run_dir_with_its_saved_config(smoke_run, commands, tmp_path):
+    run = copy_run(smoke_run[1], tmp_path / "run")  # a finished run of 7 steps
     events_before = len(glob.glob(str(run / "tensorboard" / "events.*")))
     proc = commands(
         "motion-rvq-train", f"resume={run}", "trainer.max_steps=12", "callbacks.progress_bar=none"
@@ -171,11 +169,10 @@ def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
 
 
 @pytest.mark.slow
-def test_the_same_seed_gives_the_same_metrics_and_another_seed_does_not(train, smoke):
-    run, _ = smoke
-    every_6 = ("trainer.val_check_interval=6", "callbacks.checkpoint.every_n_train_steps=6")
-    again = train(*every_6, steps=12).run_dir
-    other = train(*every_6, "seed=43", steps=12).run_dir
+def test_the_same_seed_gives_the_same_metrics_and_another_seed_does_not(commands, smoke_run):
+    _, run = smoke_run
+    again = commands("motion-rvq-train", *SMOKE_RUN).run_dir
+    other = commands("motion-rvq-train", *SMOKE_RUN, "seed=43").run_dir
     assert metrics(again) == metrics(run)
     assert metrics(other)["val/mpjpe_mm"] != metrics(run)["val/mpjpe_mm"]
 

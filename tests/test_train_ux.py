@@ -14,8 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-SMOKE = ["debug=smoke", "callbacks.num_render_motions=1"]
+from shared_runs import SMOKE, copy_run
 
 
 # --------------------------------------------------------------------------- reading TensorBoard
@@ -68,11 +67,8 @@ def is_bookkeeping(name: str) -> bool:
 
 
 # --------------------------------------------------------------------------- one run
-@pytest.fixture(scope="module")
-def smoke_run(commands):
-    """debug=smoke for 7 steps (validations at 5 and 7), with the rich progress bar."""
-    ran = commands("motion-rvq-train", *SMOKE, "trainer.max_steps=7", "callbacks.progress_bar=rich")
-    return ran, ran.run_dir
+# smoke_run (tests/shared_runs.py): debug=smoke for 7 steps (validations at 5 and 7), with the
+# rich progress bar
 
 
 def test_tensorboard_logs_the_learning_rate_under_train_and_no_epoch(smoke_run):
@@ -134,23 +130,12 @@ def test_hparams_lead_with_the_overrides_then_model_loss_optim_without_bookkeepi
 
 
 # --------------------------------------------------------------------------- a sweep
-@pytest.fixture(scope="module")
-def sweep(commands):
-    """Two jobs shorter than val_check_interval (5): each must still have its best checkpoint."""
-    ran = commands(
-        "motion-rvq-train",
-        "-m",
-        *SMOKE,
-        "callbacks.progress_bar=none",
-        "trainer.max_steps=3",
-        "model.num_quantizers=1,2",
-    )
-    (sweep_dir,) = (ran.cwd / "multirun").glob("*/*")
-    return ran, sweep_dir
+# smoke_sweep (tests/shared_runs.py): two jobs shorter than val_check_interval (5), each of which
+# must still have its best checkpoint
 
 
-def test_sweep_jobs_are_tensorboard_runs_named_by_their_swept_overrides(sweep):
-    _, sweep_dir = sweep
+def test_sweep_jobs_are_tensorboard_runs_named_by_their_swept_overrides(smoke_sweep):
+    _, sweep_dir = smoke_sweep
     from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
 
     tb = EventMultiplexer().AddRunsFromDirectory(str(sweep_dir))
@@ -164,8 +149,8 @@ def test_sweep_jobs_are_tensorboard_runs_named_by_their_swept_overrides(sweep):
         assert not [n for n in run["hparams"] if is_bookkeeping(n)]
 
 
-def test_a_run_shorter_than_val_check_interval_has_its_best_checkpoint(sweep):
-    _, sweep_dir = sweep
+def test_a_run_shorter_than_val_check_interval_has_its_best_checkpoint(smoke_sweep):
+    _, sweep_dir = smoke_sweep
     for job in ("0", "1"):
         metrics = json.loads((sweep_dir / job / "metrics.json").read_text())
         assert metrics["status"] == "completed" and metrics["step"] == 3
@@ -173,15 +158,15 @@ def test_a_run_shorter_than_val_check_interval_has_its_best_checkpoint(sweep):
         assert step == 3 and score == pytest.approx(metrics["val/mpjpe_mm"], rel=1e-6)
 
 
-def test_the_sweep_is_still_summarised_by_job_directory(sweep, commands):
-    _, sweep_dir = sweep
+def test_the_sweep_is_still_summarised_by_job_directory(smoke_sweep, commands, tmp_path):
+    sweep_dir = copy_run(smoke_sweep[1], tmp_path / "sweep")
     commands("motion-rvq-summarize", str(sweep_dir))
     text = (sweep_dir / "summary.csv").read_text()
     assert text.count("\n0,") == 1 and text.count("\n1,") == 1, text[:500]
 
 
-def test_a_resumed_sweep_job_continues_in_its_tensorboard_run(sweep, commands):
-    _, sweep_dir = sweep
+def test_a_resumed_sweep_job_continues_in_its_tensorboard_run(smoke_sweep, commands, tmp_path):
+    sweep_dir = copy_run(smoke_sweep[1], tmp_path / "sweep")
     job = sweep_dir / "1"
     run = job / "tensorboard" / "model.num_quantizers=2"
     before = len(event_files(run))
