@@ -27,8 +27,8 @@ workers and no host-to-device copy per step. The batches are the DataLoader path
 a distributed trainer too: each rank draws the share Lightning's DistributedSampler gives it), so
 the choice changes speed only. "auto" (the default) makes the data resident where it fits: on the
 CPU when the features are in memory (mmap=false; nothing is copied), on a CUDA device when they
-take at most RESIDENT_FREE_FRACTION of its free memory. Both modes are served; validation and test
-always use the loader.
+take at most RESIDENT_FREE_FRACTION (datamodules.resident) of its free memory. Both modes are
+served; validation and test always use the loader.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ from datamodules.dataset import MEAN_FILE, MOTION_DIR, STD_FILE, MotionDataset
 from datamodules.names import name_problem
 from datamodules.npy import MotionDataError
 from datamodules.reading import RawSplit, SplitReader, format_problems
-from datamodules.resident import ResidentBatches, ResidentFeatures
+from datamodules.resident import ResidentBatches, ResidentFeatures, lightning_shards_training, resident_fits
 from datamodules.samplers import (
     EpochRandomSampler,
     LengthBucketBatchSampler,
@@ -67,7 +67,6 @@ SHORT_WINDOWS = ("pad", "drop")
 BAD_FILE_POLICIES = ("error", "skip")
 BUCKET_BATCHES = 100  # mode="motion": sort by length within chunks of this many batches
 MAX_AUTO_WORKERS = 4  # num_workers="auto" uses at most this many loader processes
-RESIDENT_FREE_FRACTION = 0.5  # resident="auto" on a GPU: the features take at most this of its free memory
 _ROLES = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
 
 
@@ -96,14 +95,6 @@ def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
 
 def _check_int(key: str, value: Any, minimum: int, optional: bool = False) -> None:
     check_int(f"data.{key}", value, minimum, optional=optional, error=MotionDataError)
-
-
-def lightning_shards_training(trainer: Any) -> bool:
-    """Whether Lightning puts a DistributedSampler into a train DataLoader under `trainer`: its data
-    connector does so when the strategy is distributed (DDP and the like, even on one device) and
-    Trainer(use_distributed_sampler=True), the default."""
-    connector = trainer._accelerator_connector
-    return bool(connector.use_distributed_sampler and connector.is_distributed)
 
 
 class MotionDataModule(LightningDataModule):
@@ -314,26 +305,7 @@ class MotionDataModule(LightningDataModule):
         if self.resident is True or (self._resident is not None and self._resident.device == device):
             return device  # asked for, or already there (its memory no longer counts as free)
         needed = ResidentFeatures.bytes_needed(self.dataset("train"), self.feature_dim)
-        if device.type == "cpu":
-            fits, why = not self.mmap, "data.mmap=true keeps the features out of memory"
-        elif device.type == "cuda":
-            free = torch.cuda.mem_get_info(device)[0]
-            fits = needed <= RESIDENT_FREE_FRACTION * free
-            why = f"more than {RESIDENT_FREE_FRACTION:.0%} of the {free / 1e9:.2f} GB free on {device}"
-        else:
-            fits, why = False, f"no free-memory query for {device.type} devices"
-        if fits:
-            log.info(
-                "data.resident=auto: train batches gathered on %s (%.2f GB of features)", device, needed / 1e9
-            )
-            return device
-        log.info(
-            "data.resident=auto: the DataLoader path (%.2f GB of features: %s); data.resident=true forces "
-            "resident batches",
-            needed / 1e9,
-            why,
-        )
-        return None
+        return device if resident_fits(needed, device, self.mmap) else None
 
     def val_dataloader(self) -> DataLoader:
         return self._eval_loader("val")

@@ -13,6 +13,7 @@ motion).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -26,8 +27,44 @@ from datamodules.dataset import InMemoryFeatures, MotionDataset
 from datamodules.npy import MotionDataError
 from datamodules.samplers import LengthBucketBatchSampler
 
+log = logging.getLogger(__name__)
+
 BYTES_PER_VALUE = 4  # the features are float32
+RESIDENT_FREE_FRACTION = 0.5  # resident="auto" on a GPU: the features take at most this of its free memory
 PADDED = "padded"  # batch key: whether any frame of the batch is padding, known on the host (no device read)
+
+
+def lightning_shards_training(trainer: Any) -> bool:
+    """Whether Lightning puts a DistributedSampler into a train DataLoader under `trainer`: its data
+    connector does so when the strategy is distributed (DDP and the like, even on one device) and
+    Trainer(use_distributed_sampler=True), the default."""
+    connector = trainer._accelerator_connector
+    return bool(connector.use_distributed_sampler and connector.is_distributed)
+
+
+def resident_fits(needed: int, device: torch.device, mmap: bool) -> bool:
+    """data.resident=auto: whether `needed` bytes of features go resident on `device` (on the CPU
+    unless memory-mapped; on CUDA within RESIDENT_FREE_FRACTION of the free memory). Logged."""
+    if device.type == "cpu":
+        fits, why = not mmap, "data.mmap=true keeps the features out of memory"
+    elif device.type == "cuda":
+        free = torch.cuda.mem_get_info(device)[0]
+        fits = needed <= RESIDENT_FREE_FRACTION * free
+        why = f"more than {RESIDENT_FREE_FRACTION:.0%} of the {free / 1e9:.2f} GB free on {device}"
+    else:
+        fits, why = False, f"no free-memory query for {device.type} devices"
+    if fits:
+        log.info(
+            "data.resident=auto: train batches gathered on %s (%.2f GB of features)", device, needed / 1e9
+        )
+    else:
+        log.info(
+            "data.resident=auto: the DataLoader path (%.2f GB of features: %s); data.resident=true forces "
+            "resident batches",
+            needed / 1e9,
+            why,
+        )
+    return fits
 
 
 class ResidentFeatures:

@@ -303,8 +303,8 @@ def test_a_checkpoint_that_needs_pickle_is_refused_everywhere_and_never_unpickle
 # --------------------------------------------------------------------------- torch.compile
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_model_compile_true_uses_inductor_on_the_cpu_with_the_same_outputs(tmp_path, monkeypatch):
-    """The default backend, compiled for real (a cold cache under tmp_path): eval forward only,
-    which keeps the compile to a few tens of seconds on 2 cores."""
+    """The default backend, compiled for real (a cold cache under tmp_path): the whole step
+    (forward and loss) in eval mode only, which keeps the compile to a few tens of seconds on 2 cores."""
     from torch._dynamo.utils import counters
 
     from motion_rvq.training.module import RVQVAEModule
@@ -317,14 +317,20 @@ def test_model_compile_true_uses_inductor_on_the_cpu_with_the_same_outputs(tmp_p
         compiled = RVQVAEModule(model={**tiny, "compile": True}, feature_dim=263)
         assert compiled.compile_backend == "inductor"
         compiled.configure_model()
+        x = torch.randn(2, 263, 24)
+        compiled.train()
+        compiled._model_step(x, None, None)  # eager: initialises the codebooks
         plain = RVQVAEModule(model=tiny, feature_dim=263)
         plain.load_state_dict(compiled.state_dict())  # the same keys: strict
-        x = torch.randn(2, 263, 24)
-        compiled.model.eval()
-        plain.model.eval()
+        compiled.eval()
+        plain.eval()
+        step = compiled._step_function()
+        assert step is compiled._compiled_step
         with torch.no_grad():
-            torch.testing.assert_close(compiled.model(x)[0], plain.model(x)[0], rtol=1e-4, atol=1e-5)
-        assert counters["stats"]["unique_graphs"] >= 2  # encoder and decoder went through dynamo
+            ours, theirs = step(x, None, None), plain._model_step(x, None, None)
+        torch.testing.assert_close(ours[0], theirs[0], rtol=1e-4, atol=1e-5)  # the reconstruction
+        torch.testing.assert_close(ours[1], theirs[1], rtol=1e-4, atol=1e-5)  # the loss
+        assert counters["stats"]["unique_graphs"] >= 1  # the step went through dynamo
         assert any((tmp_path / "inductor").rglob("*.py"))  # and inductor wrote their kernels
     finally:
         torch._dynamo.reset()
