@@ -328,6 +328,10 @@ def quiet_lightning_tips() -> None:
     for name in ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.rank_zero"):
         logging.getLogger(name).addFilter(_DropTips())
     warnings.filterwarnings("ignore", message=".*isinstance.treespec, LeafSpec.*")  # inside Lightning
+    # the module's host-side batch hook is meant to run with any datamodule
+    warnings.filterwarnings(
+        "ignore", message=".*overridden `on_before_batch_transfer` in `LightningModule`.*"
+    )
 
 
 def run_logger(cfg: Any, run_dir: Path, resuming: bool, resumed_step: int | None) -> RunLogger:
