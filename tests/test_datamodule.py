@@ -291,7 +291,7 @@ class _NameRecorder(LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
 
-class _SaveAtStep(Callback):
+class SaveAtStep(Callback):
     """Saves where ModelCheckpoint(every_n_train_steps=...) does: after a train batch."""
 
     def __init__(self, step: int, path: Path) -> None:
@@ -313,7 +313,7 @@ def _fit(data_dir: Path, steps: int, callbacks=(), ckpt_path=None) -> list[list[
 @pytest.mark.parametrize("stop", [3, 4])  # mid-epoch, and on the last batch of epoch 0 (4 batches/epoch)
 def test_lightning_fit_resumed_from_a_checkpoint_sees_exactly_the_remaining_batches(data_dir, tmp_path, stop):
     ckpt = tmp_path / "mid.ckpt"
-    whole = _fit(data_dir, 7, callbacks=[_SaveAtStep(stop, ckpt)])
+    whole = _fit(data_dir, 7, callbacks=[SaveAtStep(stop, ckpt)])
     first_epoch = sorted(n for batch in whole[:4] for n in batch)
     assert len(whole) == 7 and first_epoch == [f"train_{i:03d}" for i in range(16)]
     assert _fit(data_dir, 7, ckpt_path=ckpt) == whole[stop:]

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
-from test_datamodule import D, assert_same_batches, epoch_batches, make_dm, write_motion_dir
+from lightning.pytorch import LightningModule, Trainer
+from test_datamodule import D, SaveAtStep, assert_same_batches, epoch_batches, make_dm, write_motion_dir
 
 from datamodules import (
     InMemoryFeatures,
@@ -169,15 +169,6 @@ class _NameRecorder(LightningModule):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
 
-class _SaveAtStep(Callback):
-    def __init__(self, step: int, path: Path) -> None:
-        self.step, self.path = step, path
-
-    def on_train_batch_end(self, trainer, *args) -> None:
-        if trainer.global_step == self.step:
-            trainer.save_checkpoint(self.path)
-
-
 def _trainer(steps: int, **kwargs) -> Trainer:
     return Trainer(max_steps=steps, accelerator="cpu", logger=False, enable_checkpointing=False,
                    enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
@@ -195,7 +186,7 @@ def _fit(data_dir: Path, steps: int, resident: bool, callbacks=(), ckpt_path=Non
 @pytest.mark.parametrize("stop", [3, 4])  # mid-epoch, and on the last batch of epoch 0 (4 batches/epoch)
 def test_lightning_fit_on_resident_data_resumes_with_exactly_the_remaining_batches(data_dir, tmp_path, stop):
     ckpt = tmp_path / "mid.ckpt"
-    whole = _fit(data_dir, 7, resident=True, callbacks=[_SaveAtStep(stop, ckpt)])
+    whole = _fit(data_dir, 7, resident=True, callbacks=[SaveAtStep(stop, ckpt)])
     assert whole == _fit(data_dir, 7, resident=False), "the loader path trains on the same batches"
     assert _fit(data_dir, 7, resident=True, ckpt_path=ckpt) == whole[stop:]
 

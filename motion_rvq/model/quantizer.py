@@ -434,12 +434,12 @@ def _restart_candidates(
 
 @torch.no_grad()
 def _update(
-    layers, x: Tensor, valid: Tensor | None, real: Tensor, search: _Search, tables
+    layers, x: Tensor, valid: Tensor | None, real: Tensor, search: _Search, tables, counts: list[Tensor]
 ) -> tuple[list, list]:
-    """EMA update of every layer from the whole (global) batch, then restarts; returns the
-    global code counts and the codes restarted, per layer. One all-reduce serves every layer."""
+    """EMA update of every layer from the whole (global) batch, given this rank's code `counts`,
+    then restarts; returns the global code counts and the codes restarted, per layer. One
+    all-reduce serves every layer."""
     k = layers[0].num_embeddings
-    counts = [code_counts(idx, k + 1)[:k] for idx in search.indices]
     sums = [s[:k] for s in search.sums]
     restart = any(layer.dead_code_threshold > 0 for layer in layers)
     candidates = _restart_candidates(x, valid, real, search, tables) if restart else []
@@ -512,10 +512,10 @@ def residual_quantize(
             x, padded, layers, tables, need_grad=need_grad, need_sums=update, workspace=workspace
         )
         k = layers[0].num_embeddings
+        counts = [code_counts(idx, k + 1)[:k] for idx in search.indices]  # padded steps: code k, dropped
         if update:
-            counts, restarted = _update(layers, x, valid, real, search, tables)
+            counts, restarted = _update(layers, x, valid, real, search, tables, counts)
         else:
-            counts = [code_counts(idx, k + 1)[:k] for idx in search.indices]
             restarted = [torch.zeros((), dtype=torch.long, device=z.device) for _ in layers]
         stats.counts.extend(counts)
         stats.restarted.extend(restarted)
