@@ -25,6 +25,7 @@ from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks
 from torch import nn
 
 from datamodules import MotionDataModule
+from motion_rvq.model import rowconv
 from motion_rvq.training.logging import RunLogger
 from motion_rvq.training.module import RVQVAEModule
 
@@ -55,7 +56,7 @@ def conv_flops(model: nn.Module, batch: torch.Tensor) -> tuple[float, float]:
         for n, m in model.named_modules()
         if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d))
     ]
-    with torch.no_grad():
+    with torch.no_grad(), rowconv.disabled():  # the row layout calls no convolution module
         model.eval()
         model(batch)
         model.train()
@@ -147,9 +148,10 @@ class PartTimer(L.Callback):
 def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str | None) -> dict[str, float]:
     """Seconds per bare training step (the module's `_model_step`: forward, quantizer, loss; then
     backward; no optimizer, no Lightning) of the seed model on one batch, interleaved: unpadded
-    (mask None: torch's BatchNorm), the same batch with 2% of its frames padded (the masked path:
-    masked BatchNorm, padded latent steps in the quantizer), and compiled with `compile_backend`
-    (unpadded) when given."""
+    (mask None), the same batch with 2% of its frames padded (the masked path: padded frames out
+    of the BatchNorm statistics, padded latent steps in the quantizer), unpadded with torch's
+    convolution modules instead of the row layout (`rowconv.disabled`), and compiled with
+    `compile_backend` (unpadded) when given."""
     torch.manual_seed(0)
     module = RVQVAEModule(model={**SEED_MODEL, "quantization_dropout": 0.0}, feature_dim=263)
     module.train()
@@ -166,7 +168,15 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
 
         return run
 
-    cases = {"unpadded": step(module._model_step, None), "padded_2pct": step(module._model_step, mask)}
+    def torch_convolutions() -> None:
+        with rowconv.disabled():
+            step(module._model_step, None)()
+
+    cases = {
+        "unpadded": step(module._model_step, None),
+        "padded_2pct": step(module._model_step, mask),
+        "torch_convolutions": torch_convolutions,
+    }
     if compile_backend:
         module.compile_backend = compile_backend
         module.configure_model()
@@ -270,7 +280,9 @@ def main() -> None:
     print(
         f"bare step (forward + loss + backward, batch {args.batch} x {args.frames}): unpadded "
         f"{bare['unpadded'] * 1e3:.0f} ms ({bound / bare['unpadded']:.0%} of the bound), 2% of the frames "
-        f"padded {bare['padded_2pct'] * 1e3:.0f} ms ({bare['padded_2pct'] / bare['unpadded']:.2f}x)"
+        f"padded {bare['padded_2pct'] * 1e3:.0f} ms ({bare['padded_2pct'] / bare['unpadded']:.2f}x), torch's "
+        f"convolutions instead of the row layout {bare['torch_convolutions'] * 1e3:.0f} ms "
+        f"({bare['torch_convolutions'] / bare['unpadded']:.2f}x)"
         + (
             f", compiled ({backend}) {bare['compiled'] * 1e3:.0f} ms ({bound / bare['compiled']:.0%} of the "
             f"bound; compiling took {bare['compile_s']:.0f} s)"

@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from motion_rvq.model import rowconv
 from motion_rvq.training.module import RVQVAEModule
 
 TINY = dict(
@@ -82,6 +83,13 @@ def test_the_training_step_is_one_graph_without_a_break():
 
 
 def test_compiled_and_eager_steps_give_the_same_outputs_gradients_and_codebooks():
+    # Compiled, the networks run torch's convolution modules; eager, on the CPU, the row layout,
+    # which tests/test_fastconv.py holds to them. Here eager takes the modules too.
+    with rowconv.disabled():
+        compiled_and_eager_steps_agree()
+
+
+def compiled_and_eager_steps_agree() -> None:
     torch._dynamo.reset()
     eager = initialised_module()
     compiled = copy.deepcopy(eager)

@@ -2,6 +2,10 @@
 
 Each block is Conv1d(kernel 3) -> ReLU -> BatchNorm, the BatchNorm counting real frames only
 and zeroing padded ones, so padding never reaches a real frame through the next kernel.
+
+Eager float32 on the CPU, both networks run in the frames-as-rows layout of
+`motion_rvq.model.rowconv` (the same parameters and results, as GEMMs); elsewhere, compiled or
+under autocast, the blocks run as the torch modules they are.
 """
 
 from __future__ import annotations
@@ -12,6 +16,16 @@ from torch import Tensor, nn
 from motion_rvq.checks import check_int, check_power_of_two
 from motion_rvq.model.masking import as_channel_mask, downsample_mask, upsample_mask
 from motion_rvq.model.norm import MaskedBatchNorm1d
+from motion_rvq.model.rowconv import (
+    IN_PAD,
+    STRIDE1,
+    STRIDE2,
+    TRANSPOSED,
+    relu_norm_rows,
+    row_conv,
+    to_rows,
+    use_row_layout,
+)
 
 
 class ConvBlock(nn.Module):
@@ -73,11 +87,24 @@ class MotionEncoder(nn.Module):
 
         Returns z (B, latent_dim, N / ratio), zero at padded steps, and its mask (B, N / ratio).
         """
+        if x.shape[-1] % self.downsampling_ratio == 0 and use_row_layout(x, self.blocks[0].conv.weight):
+            return self._forward_rows(x, mask)
         for block in self.blocks:
             if mask is not None and block.conv.stride[0] == 2:
                 mask = downsample_mask(mask)
             x = block(x, mask)
         return x, mask
+
+    def _forward_rows(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        kinds = [STRIDE2 if block.conv.stride[0] == 2 else STRIDE1 for block in self.blocks]
+        rows, layout = to_rows(x, IN_PAD[kinds[0]])
+        for i, (block, kind) in enumerate(zip(self.blocks, kinds, strict=True)):
+            if mask is not None and kind == STRIDE2:
+                mask = downsample_mask(mask)
+            h, layout = row_conv(rows, layout, block.conv, kind)
+            pad = IN_PAD[kinds[i + 1]] if i + 1 < len(kinds) else 0  # the last: (B n, C) dense
+            rows, layout = relu_norm_rows(h, layout, _row_mask(mask, h.dtype), block.norm, pad)
+        return layout.real(rows).transpose(1, 2), mask
 
 
 class MotionDecoder(nn.Module):
@@ -112,9 +139,33 @@ class MotionDecoder(nn.Module):
 
     def forward(self, q: Tensor, mask: Tensor | None = None) -> Tensor:
         """q: (B, latent_dim, n), zero at padded steps; mask: (B, n) bool or None."""
+        if use_row_layout(q, self.out.weight):
+            return self._forward_rows(q, mask)
         for block in self.blocks:
             if mask is not None and isinstance(block.conv, nn.ConvTranspose1d):
                 mask = upsample_mask(mask)
             q = block(q, mask)
         y = self.out(q)
         return y if mask is None else y * as_channel_mask(mask, y.dtype)
+
+    def _forward_rows(self, q: Tensor, mask: Tensor | None) -> Tensor:
+        kinds = [TRANSPOSED if isinstance(b.conv, nn.ConvTranspose1d) else STRIDE1 for b in self.blocks]
+        kinds.append(STRIDE1)  # the output convolution
+        rows, layout = to_rows(q, IN_PAD[kinds[0]])
+        for i, block in enumerate(self.blocks):
+            if mask is not None and kinds[i] == TRANSPOSED:
+                mask = upsample_mask(mask)
+            h, layout = row_conv(rows, layout, block.conv, kinds[i])
+            rows, layout = relu_norm_rows(
+                h, layout, _row_mask(mask, h.dtype), block.norm, IN_PAD[kinds[i + 1]]
+            )
+        y, layout = row_conv(rows, layout, self.out, STRIDE1)
+        y = layout.real(y)
+        if mask is not None:
+            y = y * _row_mask(mask, y.dtype)
+        return y.transpose(1, 2)
+
+
+def _row_mask(mask: Tensor | None, dtype: torch.dtype) -> Tensor | None:
+    """(B, n) bool -> (B, n, 1) of `dtype`, for multiplying row-layout (B, n, C) activations."""
+    return None if mask is None else mask.unsqueeze(2).to(dtype)
