@@ -5,7 +5,7 @@ synthetic data, TensorBoard logging every step, EMA codebook updates) at batch 6
 windows, timed per part with hooks: data, forward (quantizer separately), backward,
 optimizer, logging. The bound is the step's convolution and distance-matmul FLOPs (forward and
 backward; counted from the layers' real shapes) at the GEMM rate of a 4096x256 @ 256x512
-matmul measured in the same run.
+matmul measured in the same run (the best of three bursts: before, between and after the timings).
 
     python benchmarks/bench_train.py [--steps 12] [--batch 64] [--threads 2] [--json out.json]
 """
@@ -26,6 +26,7 @@ from torch import nn
 
 from datamodules import MotionDataModule
 from motion_rvq.model import rowconv
+from motion_rvq.training.fit import keep_freed_memory
 from motion_rvq.training.logging import RunLogger
 from motion_rvq.training.module import RVQVAEModule
 
@@ -68,12 +69,12 @@ def conv_flops(model: nn.Module, batch: torch.Tensor) -> tuple[float, float]:
 
 
 def gemm_rate(repeats: int = 20) -> float:
-    a, b = torch.randn(4096, 256), torch.randn(256, 512)
-    a @ b
+    a, b, c = torch.randn(4096, 256), torch.randn(256, 512), torch.empty(4096, 512)
+    torch.mm(a, b, out=c)
     best = float("inf")
-    for _ in range(repeats):
+    for _ in range(repeats):  # into one output: no page faults of a fresh 8 MB tensor in the timing
         start = time.perf_counter()
-        a @ b
+        torch.mm(a, b, out=c)
         best = min(best, time.perf_counter() - start)
     return 2 * 4096 * 256 * 512 / best
 
@@ -212,6 +213,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as motion-rvq-train does
     L.seed_everything(0, verbose=False)
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
 
@@ -254,8 +256,13 @@ def main() -> None:
         deterministic=True,
         accelerator="cpu",
     )
+    rates = [gemm_rate()]  # the machine's GEMM rate wanders: its best of three bursts, spread out
     trainer.fit(module, datamodule=dm)
-    rate = gemm_rate()
+    rates.append(gemm_rate())
+    backend = None if args.compile_backend == "none" else args.compile_backend
+    bare = bare_step_figures(args.batch, args.frames, args.rounds, backend)
+    rates.append(gemm_rate())
+    rate = max(rates)
 
     med = {k: statistics.median(v) for k, v in timer.parts.items() if v}
     whole = med["data"] + med["step"]
@@ -266,7 +273,7 @@ def main() -> None:
         f"medians of {args.steps} steps after {args.warmup} warm-up"
     )
     print(
-        f"GEMM rate {rate / 1e9:.0f} GFLOP/s; step FLOPs {step_flops / 1e9:.1f} G (conv fwd {fwd_conv / 1e9:.1f}, "
+        f"GEMM rate {rate / 1e9:.0f} GFLOP/s (best of {', '.join(f'{r / 1e9:.0f}' for r in rates)}); step FLOPs {step_flops / 1e9:.1f} G (conv fwd {fwd_conv / 1e9:.1f}, "
         f"conv bwd {bwd_conv / 1e9:.1f}, distances {distance / 1e9:.2f}) -> bound {bound * 1e3:.0f} ms"
     )
     for part in ("data", "forward", "quantizer", "backward", "optimizer", "logging"):
@@ -275,8 +282,6 @@ def main() -> None:
         f"  {'whole step':<10} {whole * 1e3:8.1f} ms -> {frames / whole:,.0f} frames/s, {bound / whole:.0%} of bound "
         f"(target 70%)"
     )
-    backend = None if args.compile_backend == "none" else args.compile_backend
-    bare = bare_step_figures(args.batch, args.frames, args.rounds, backend)
     print(
         f"bare step (forward + loss + backward, batch {args.batch} x {args.frames}): unpadded "
         f"{bare['unpadded'] * 1e3:.0f} ms ({bound / bare['unpadded']:.0%} of the bound), 2% of the frames "

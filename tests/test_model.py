@@ -332,3 +332,41 @@ def test_masked_batch_norm_closed_form_backward_equals_autograd_through_the_mome
     torch.testing.assert_close(bn(x.detach(), mask), y.detach(), rtol=1e-5, atol=1e-5)
     for got, want in ((x.grad, ref_x.grad), (bn.weight.grad, w.grad), (bn.bias.grad, b.grad)):
         torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_the_optimizer_is_adamw_fused_where_torch_has_it_and_steps_as_the_loop_does():
+    from motion_rvq.training.module import adamw
+
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(7, 5)), torch.nn.Parameter(torch.randn(3))]
+    reference = [torch.nn.Parameter(p.detach().clone()) for p in params]
+    fused = adamw(params, lr=1e-2, betas=(0.9, 0.99), weight_decay=0.01)
+    loop = torch.optim.AdamW(reference, lr=1e-2, betas=(0.9, 0.99), weight_decay=0.01, foreach=False)
+    assert fused.defaults.get("fused") is True  # torch >= 2.4 has it on the CPU
+    for step in range(5):
+        for p, q in zip(params, reference, strict=True):
+            p.grad = torch.full_like(p, 0.1 * (step + 1)) + p.detach()
+            q.grad = p.grad.clone()
+        fused.step()
+        loop.step()
+    for p, q in zip(params, reference, strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+def test_freed_activation_memory_is_kept_for_the_next_step_on_linux():
+    """After keep_freed_memory (motion-rvq-train calls it), freeing and again allocating the same
+    8 MB tensor costs no page faults: the block is reused, not returned to the system."""
+    import resource
+    import sys
+
+    from motion_rvq.training.fit import keep_freed_memory
+
+    if sys.platform != "linux":
+        pytest.skip("glibc's malloc only")
+    assert keep_freed_memory()
+    torch.ones(2 << 20)  # once, to grow the heap
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(20):
+        torch.ones(2 << 20)  # 8 MB, freed at once
+    faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+    assert faults < 20 * 2048 // 10, faults  # without it: every page of every allocation, 40,960

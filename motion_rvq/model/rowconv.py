@@ -299,13 +299,9 @@ class _ReluNormRows(torch.autograd.Function):
         sum_gc = column_dot(g, centred)
         grad_h = None
         if ctx.needs_input_grad[0]:
-            grad_a = g.mul(scale)
+            # the m-weighted shift term is left unmasked: the ReLU's gradient zeroes padded frames (a = 0)
+            grad_a = torch.addcmul(-scale * sum_g / total, g, scale)
             grad_a.addcmul_(centred, -scale * invstd.square() * sum_gc / total)
-            shift = -scale * sum_g / total
-            if m is not None:
-                grad_a.addcmul_(m, shift)
-            else:
-                grad_a.add_(shift)
             grad_h = layout.empty(a.shape[2], a)
             torch.ops.aten.threshold_backward.grad_input(grad_a, a, 0.0, grad_input=layout.real(grad_h))
         grad_weight = sum_gc * invstd if ctx.needs_input_grad[2] else None

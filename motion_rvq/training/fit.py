@@ -3,7 +3,9 @@ Trainer from a composed config, fit, and write the run's results (metrics.json).
 
 from __future__ import annotations
 
+import ctypes
 import json
+import sys
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -54,6 +56,24 @@ METRICS_FILE = "metrics.json"
 TRAIN_SPLIT_KEY = "train_split/mpjpe_mm"
 
 
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed blocks for reuse instead of handing them back to the system.
+
+    Every training step allocates and frees the same multi-megabyte activations; by default glibc
+    returns large blocks (mmap, heap trimming) and the next step faults each 4 KB page back in,
+    thousands of faults per step on a CPU. Linux with glibc only, else nothing changes; returns
+    whether it applied. Process-wide: `motion-rvq-train` calls it once before training."""
+    if sys.platform != "linux":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    kept = mallopt(m_mmap_threshold, 256 << 20) or mallopt(m_mmap_threshold, 32 << 20)
+    return bool(kept) and bool(mallopt(m_trim_threshold, 1 << 30))
+
+
 def validation_evaluator(cfg: DictConfig, feature_dim: int) -> Any:
     """The user's text-to-motion evaluator for val/fid (`cfg.evaluator`), or None when none is set."""
     node = cfg.get("evaluator")
@@ -82,6 +102,7 @@ def trainer_arguments(cfg: DictConfig) -> dict[str, Any]:
 def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     """Train as `cfg` says, in `run_dir`; returns the final metrics (also in metrics.json)."""
     quiet_lightning_tips()
+    keep_freed_memory()
     run_dir = Path(run_dir)
     metrics_path = run_dir / METRICS_FILE
     trainer = None

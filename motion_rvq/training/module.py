@@ -91,6 +91,15 @@ def warmup_then(
 EVAL_MAX_LENGTH = 196  # the evaluator's longest motion (its max_motion_length)
 
 
+def adamw(params: list[torch.nn.Parameter], **kwargs: Any) -> torch.optim.AdamW:
+    """AdamW in its fused form where torch has one for the parameters' device (CPU from torch 2.4,
+    CUDA): one kernel over every tensor, some 6x faster than the per-tensor loop on CPU."""
+    try:
+        return torch.optim.AdamW(params, fused=True, **kwargs)
+    except (RuntimeError, ValueError, TypeError):
+        return torch.optim.AdamW(params, **kwargs)
+
+
 class RVQVAEModule(L.LightningModule):
     """Trains an `RVQVAE` on batches of the contract: motion (B, N, D), mask (B, N), length (B,).
 
@@ -254,8 +263,8 @@ class RVQVAEModule(L.LightningModule):
 
     def configure_optimizers(self):
         cfg = self.optim_cfg
-        opt = torch.optim.AdamW(
-            self.parameters(), lr=cfg["lr"], betas=tuple(cfg["betas"]), weight_decay=cfg["weight_decay"]
+        opt = adamw(
+            list(self.parameters()), lr=cfg["lr"], betas=tuple(cfg["betas"]), weight_decay=cfg["weight_decay"]
         )
         total = self.trainer.max_steps if self.trainer.max_steps and self.trainer.max_steps > 0 else 1
         kwargs = dict(
