@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from motion_rvq import distributed
 
@@ -225,6 +226,7 @@ class _RowConv(torch.autograd.Function):
         return layout.after(kind).zero_borders_(_conv_forward(x, taps, bias, kind))
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad: Tensor):
         x, taps = ctx.saved_tensors
         grad = grad.contiguous()
@@ -289,6 +291,7 @@ class _ReluNormRows(torch.autograd.Function):
         return out, mean, var, count
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, grad_out: Tensor, *_):
         a, centred, m, scale, invstd, total = ctx.saved_tensors
         layout, out_layout = ctx.layouts
