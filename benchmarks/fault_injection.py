@@ -80,12 +80,20 @@ def train(*overrides: str, env: dict[str, str] | None = None, check: bool = Fals
     )  # fmt: skip
 
 
-def child_env(probe_log: Path | None = None) -> dict[str, str]:
+HOLDS = {"validation": ("0.15", "0"), "checkpoint write": ("0", "0.3")}  # (validation batch, file write) s
+
+
+def child_env(probe_log: Path | None = None, phase: str | None = None) -> dict[str, str]:
+    """The runs' environment; with `probe_log`, probed, holding the moments that a kill of
+    `phase` aims at (HOLDS: each validation batch, or each file between its write and its
+    rename) and nothing else (no phase: no hold)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(HERE), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     env.pop("MOTION_RVQ_DDP_JOB", None)
     if probe_log is not None:
-        env.update(FAULT_PROBE_LOG=str(probe_log), FAULT_PROBE_VAL_HOLD="0.15", FAULT_PROBE_WRITE_HOLD="0.3")
+        val_hold, write_hold = HOLDS.get(phase or "", ("0", "0"))
+        env.update(FAULT_PROBE_LOG=str(probe_log), FAULT_PROBE_VAL_HOLD=val_hold)
+        env.update(FAULT_PROBE_WRITE_HOLD=write_hold)
     return env
 
 
@@ -128,6 +136,32 @@ def probe_events(log: Path) -> list[tuple[str, str]]:
     ]
 
 
+class ProbeTail:
+    """The probe log's events so far, read as it grows: each poll reads only the bytes appended
+    since the last one (a whole line at a time), so that polling every 2 ms takes next to no
+    CPU from the run it watches."""
+
+    def __init__(self, log: Path) -> None:
+        self.log, self.offset, self.rest = log, 0, b""
+        self.events: list[tuple[str, str]] = []
+
+    def poll(self) -> bool:
+        """Read what was appended; True if it held new events."""
+        try:
+            if self.log.stat().st_size <= self.offset:
+                return False
+            with open(self.log, "rb") as f:
+                f.seek(self.offset)
+                chunk = f.read()
+        except FileNotFoundError:
+            return False
+        self.offset += len(chunk)
+        *lines, self.rest = (self.rest + chunk).split(b"\n")
+        new = [(p[0], p[1]) for p in (line.decode().split() for line in lines) if len(p) >= 2]
+        self.events.extend(new)
+        return bool(new)
+
+
 @dataclass
 class Kill:
     phase: str
@@ -148,11 +182,15 @@ class RunResult:
     detail: str = ""
 
 
-def wait_for(log: Path, proc: subprocess.Popen, want, timeout: float = 300.0) -> bool:
-    """Poll the probe log until `want(events)` is true; False if the run ended first."""
+def wait_for(tail: ProbeTail, proc: subprocess.Popen, want, timeout: float = 300.0) -> bool:
+    """Poll the probe log (every 2 ms) until `want(events)` is true; False if the run ended
+    first. `want` sees every event so far, and is asked again only when new ones came."""
     start = time.monotonic()
+    tail.poll()
+    if want(tail.events):
+        return True
     while time.monotonic() - start < timeout:
-        if want(probe_events(log)):
+        if tail.poll() and want(tail.events):
             return True
         if proc.poll() is not None:
             return False
@@ -182,24 +220,25 @@ def kill_once(
     """Start (or resume) the run, SIGKILL it at a random moment of `phase`; None if the run
     finished before the moment came."""
     log.unlink(missing_ok=True)
-    proc = subprocess.Popen(cmd, env=child_env(log), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    tail = ProbeTail(log)
+    env = child_env(log, phase)
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        events0 = []
-        if not wait_for(log, proc, lambda ev: any(e == "step_start" for e, _ in ev)):
+        if not wait_for(tail, proc, lambda ev: any(e == "step_start" for e, _ in ev)):
             return None
-        events0 = probe_events(log)
+        events0 = tail.events
         first = int(next(v for e, v in events0 if e == "step_start"))
         remaining = STEPS - first
         if phase == "step":
             target = fresh_target(phase, list(range(first, first + max(remaining - 1, 1))), rng)
-            ok = wait_for(log, proc, lambda ev: f"step_start {target}" in {f"{e} {v}" for e, v in ev})
+            ok = wait_for(tail, proc, lambda ev: ("step_start", str(target)) in ev)
             time.sleep(rng.uniform(0.0, 0.8 * step_time))  # within the step: data, forward, backward, update
         elif phase == "validation":
             vals = [s for s in range(first + 1, STEPS) if s % 15 == 0]
             if not vals:
                 return None
             target = fresh_target(phase, vals, rng)
-            ok = wait_for(log, proc, lambda ev: f"val_batch {target}" in {f"{e} {v}" for e, v in ev})
+            ok = wait_for(tail, proc, lambda ev: ("val_batch", str(target)) in ev)
             time.sleep(rng.uniform(0.0, 0.1))  # inside the held validation batch
         else:
             writes = [s for s in range(first + 1, STEPS) if s % EVERY == 0]
@@ -207,7 +246,7 @@ def kill_once(
                 return None
             target = fresh_target(phase, writes, rng)
             ok = wait_for(
-                log,
+                tail,
                 proc,
                 lambda ev: (
                     steps_done(ev) >= target - 1
@@ -249,7 +288,7 @@ def kill_and_resume_run(
             result.detail = f"the run ended before the {phase} kill"
             break
         result.kills.append(kill)
-    done = subprocess.run(resume, env=child_env(log), capture_output=True, text=True, timeout=600)
+    done = subprocess.run(resume, env=child_env(log), capture_output=True, text=True, timeout=600)  # no hold
     if done.returncode != 0:
         result.detail = f"resume exit {done.returncode}: {done.stderr.strip().splitlines()[-1:]}"
         return result
@@ -265,8 +304,7 @@ def kill_and_resume_run(
 
 def reference_run(root: Path) -> tuple[tuple[int, dict], float]:
     run_dir, log = root / "reference", root / "probe-reference.log"
-    env = child_env(log)
-    env.update(FAULT_PROBE_VAL_HOLD="0", FAULT_PROBE_WRITE_HOLD="0")
+    env = child_env(log)  # no hold
     train(*RUN, PROBE, f"hydra.run.dir={run_dir}", env=env, check=True, timeout=600)
     lines = [line.split() for line in log.read_text().splitlines()]
     starts = {int(v): float(t) for e, v, t in lines if e == "step_start"}
@@ -278,11 +316,10 @@ def reference_run(root: Path) -> tuple[tuple[int, dict], float]:
 def sigterm_run(root: Path, reference, rng: random.Random) -> dict:
     run_dir, log = root / "sigterm", root / "probe-sigterm.log"
     cmd = [*train_command(), *RUN, PROBE, f"hydra.run.dir={run_dir}"]
-    env = child_env(log)
-    env.update(FAULT_PROBE_VAL_HOLD="0", FAULT_PROBE_WRITE_HOLD="0")
+    env = child_env(log)  # no hold
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     target = rng.randrange(5, STEPS - 10)
-    wait_for(log, proc, lambda ev: steps_done(ev) >= target)
+    wait_for(ProbeTail(log), proc, lambda ev: steps_done(ev) >= target)
     sent = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)

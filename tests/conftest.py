@@ -27,7 +27,9 @@ from shared_runs import smoke_run, smoke_sweep  # noqa: F401 (fixtures: pytest f
 
 REPO = Path(__file__).resolve().parent.parent
 
-# Overrides for a real but tiny training on the synthetic data, shared by the command tests.
+# Overrides for a real but tiny training on the synthetic data, shared by the command tests:
+# no validation pictures, no train-split figure and no model summary, which no test of a
+# tiny_training run reads (the smoke run, tests/shared_runs.py, has the pictures and the figure).
 TINY_TRAINING = [
     "data=synthetic",
     "model.latent_dim=32",
@@ -35,6 +37,9 @@ TINY_TRAINING = [
     "model.num_embeddings=32",
     "data.batch_size=16",
     "callbacks.progress_bar=none",
+    "callbacks.num_render_motions=0",
+    "eval_train_split=false",
+    "trainer.enable_model_summary=false",
 ]
 
 

@@ -1,5 +1,6 @@
 """Data-parallel codebooks with real processes (gloo on CPU): two ranks on the two halves of each
-batch must build exactly the codebooks that one process builds on the whole batch."""
+batch must build exactly the codebooks that one process builds on the whole batch. The gloo tests
+share one spawn of the two ranks (`ranks_dir`), each rank running every test's part in turn."""
 
 from __future__ import annotations
 
@@ -44,25 +45,42 @@ def train(rvq: ResidualVectorQuantizer, batches, rank: int = 0, world: int = 1) 
     return depths
 
 
-def _rank(rank: int, world: int, init_file: str, out_dir: str, masked: bool) -> None:
+def _codebook_rank(rank: int, world: int, out_dir: Path, masked: bool) -> None:
+    torch.manual_seed(0)
+    rvq = ResidualVectorQuantizer(**CONFIG)
+    depths = train(rvq, make_batches(8, masked), rank, world)
+    torch.save({"state": rvq.state_dict(), "depths": depths}, out_dir / f"rank{rank}-masked{masked}.pt")
+
+
+def _ranks(rank: int, world: int, init_file: str, out_dir: str) -> None:
+    """One rank of the process group that every gloo test below shares (one spawn of two
+    processes, not one per test): each part writes its rank's results to `out_dir`."""
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
     try:
-        torch.manual_seed(0)
-        rvq = ResidualVectorQuantizer(**CONFIG)
-        depths = train(rvq, make_batches(8, masked), rank, world)
-        torch.save({"state": rvq.state_dict(), "depths": depths}, Path(out_dir) / f"rank{rank}.pt")
+        for masked in (False, True):
+            _codebook_rank(rank, world, Path(out_dir), masked)
+        _bn_rank(rank, world, Path(out_dir))
+        _model_rank(rank, world, Path(out_dir))
     finally:
         dist.destroy_process_group()
 
 
+@pytest.fixture(scope="module")
+def ranks_dir(tmp_path_factory) -> Path:
+    """The results of two real gloo ranks, each running every part (_codebook_rank, _bn_rank,
+    _model_rank) in turn in one process group."""
+    out = tmp_path_factory.mktemp("ranks")
+    mp.spawn(_ranks, args=(2, str(out / "init"), str(out)), nprocs=2, join=True)
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("masked", [False, True])
-def test_distributed_codebooks_equal_one_process_on_the_whole_batch(tmp_path, masked):
-    mp.spawn(_rank, args=(2, str(tmp_path / "init"), str(tmp_path), masked), nprocs=2, join=True)
+def test_distributed_codebooks_equal_one_process_on_the_whole_batch(ranks_dir, masked):
     torch.manual_seed(0)
     single = ResidualVectorQuantizer(**CONFIG)
     depths = train(single, make_batches(8, masked))
-    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in range(2)]
+    ranks = [torch.load(ranks_dir / f"rank{r}-masked{masked}.pt", weights_only=True) for r in range(2)]
     assert len({d for d, _ in depths}) > 1, "dropout should vary the depth in this test"
     assert sum(n for _, n in depths[1:]) > 0, "codes should restart in this test"
     assert all(r["depths"] == depths for r in ranks)  # the same dropout draws and restarts
@@ -132,29 +150,22 @@ def make_bn():
     return bn
 
 
-def _bn_rank(rank: int, world: int, init_file: str, out_dir: str) -> None:
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    try:
-        bn = make_bn()
-        part = slice(0, BN_SPLIT) if rank == 0 else slice(BN_SPLIT, None)
-        steps = bn_train(bn, part)
-        bn.eval()
-        eval_y = bn(bn_steps()[0][0][part], bn_steps()[0][1][part])
-        torch.save(
-            {"steps": steps, "state": bn.state_dict(), "eval_y": eval_y}, Path(out_dir) / f"bn{rank}.pt"
-        )
-    finally:
-        dist.destroy_process_group()
+def _bn_rank(rank: int, world: int, out_dir: Path) -> None:
+    bn = make_bn()
+    part = slice(0, BN_SPLIT) if rank == 0 else slice(BN_SPLIT, None)
+    steps = bn_train(bn, part)
+    bn.eval()
+    eval_y = bn(bn_steps()[0][0][part], bn_steps()[0][1][part])
+    torch.save({"steps": steps, "state": bn.state_dict(), "eval_y": eval_y}, out_dir / f"bn{rank}.pt")
 
 
 @pytest.mark.slow
-def test_distributed_masked_batchnorm_equals_one_process_on_the_whole_batch(tmp_path):
-    mp.spawn(_bn_rank, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
+def test_distributed_masked_batchnorm_equals_one_process_on_the_whole_batch(ranks_dir):
     single = make_bn()
     steps = bn_train(single)
     single.eval()
     eval_y = single(*bn_steps()[0][:2])
-    ranks = [torch.load(tmp_path / f"bn{r}.pt", weights_only=True) for r in range(2)]
+    ranks = [torch.load(ranks_dir / f"bn{r}.pt", weights_only=True) for r in range(2)]
     parts = [slice(0, BN_SPLIT), slice(BN_SPLIT, None)]
     close = dict(rtol=0, atol=1e-5)
     for s, want in enumerate(steps):
@@ -218,28 +229,23 @@ def model_train(model, part: slice = slice(None)) -> list[dict[str, torch.Tensor
     return out
 
 
-def _model_rank(rank: int, world: int, init_file: str, out_dir: str) -> None:
+def _model_rank(rank: int, world: int, out_dir: Path) -> None:
     from motion_rvq import RVQVAE
 
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
-    try:
-        torch.manual_seed(0)
-        model = RVQVAE(**MODEL)
-        steps = model_train(model, slice(3 * rank, 3 * rank + 3))
-        torch.save({"steps": steps, "state": model.state_dict()}, Path(out_dir) / f"model{rank}.pt")
-    finally:
-        dist.destroy_process_group()
+    torch.manual_seed(0)
+    model = RVQVAE(**MODEL)
+    steps = model_train(model, slice(3 * rank, 3 * rank + 3))
+    torch.save({"steps": steps, "state": model.state_dict()}, out_dir / f"model{rank}.pt")
 
 
 @pytest.mark.slow
-def test_distributed_rvqvae_training_steps_equal_one_process_on_the_whole_batch(tmp_path):
+def test_distributed_rvqvae_training_steps_equal_one_process_on_the_whole_batch(ranks_dir):
     from motion_rvq import RVQVAE
 
-    mp.spawn(_model_rank, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2, join=True)
     torch.manual_seed(0)
     single = RVQVAE(**MODEL)
     steps = model_train(single)
-    ranks = [torch.load(tmp_path / f"model{r}.pt", weights_only=True) for r in range(2)]
+    ranks = [torch.load(ranks_dir / f"model{r}.pt", weights_only=True) for r in range(2)]
     for s, want in enumerate(steps):
         for r in range(2):
             got, part = ranks[r]["steps"][s], slice(3 * r, 3 * r + 3)

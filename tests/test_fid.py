@@ -177,7 +177,9 @@ def test_the_trace_of_the_root_equals_the_eigenvalues_of_the_product():
     rng = np.random.default_rng(7)
     A, B = rng.normal(size=(20, 20)), rng.normal(size=(20, 8))
     S1, S2 = A @ A.T, B @ B.T  # S2 of rank 8
-    expected = np.sqrt(np.clip(np.linalg.eigvals(S1 @ S2).real, 0, None)).sum()
+    # S1 S2 = S1 B B^T has the nonzero eigenvalues of the symmetric B^T S1 B: computed that way
+    # (eigvalsh), the reference is accurate on every LAPACK, unlike eigvals of the product
+    expected = np.sqrt(np.clip(np.linalg.eigvalsh(B.T @ S1 @ B), 0, None)).sum()
     assert trace_sqrt_product(S1, S2) == pytest.approx(expected, rel=1e-8)
     assert trace_sqrt_product(S2, S1) == pytest.approx(expected, rel=1e-8)
 

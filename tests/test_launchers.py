@@ -91,6 +91,8 @@ def signalled_sweep(tmp_path_factory, commands) -> dict:
     argv = ["-m", *LOCAL_SWEEP, SIGNALS, f"hydra.sweep.dir={sw}"]
     tests = str(Path(__file__).resolve().parent)
     env = {"PYTHONPATH": os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p)}
+    # the two jobs run at once here: each its half of the cores, as each SLURM job has cores of its own
+    env["OMP_NUM_THREADS"] = str(max(1, len(os.sched_getaffinity(0)) // 2))
     first = commands("motion-rvq-train", *argv, cwd=root / "cwd", check=False, env=env)
     first_logs = job_logs(sw)
     first = {

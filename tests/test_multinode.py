@@ -34,6 +34,9 @@ TESTS = Path(__file__).resolve().parent
 TINY = ["debug=smoke", "callbacks.progress_bar=none"]
 CPU = ["trainer.accelerator=cpu", "trainer.precision=32-true"]  # the recipe's GPU settings, on CPU
 HANG_GUARD_S = 300  # a run that takes longer has hung (not a figure)
+# Each "node" gets its half of this machine's cores, as if it were a machine of its own (two
+# nodes of the default intra-op threads would each use every core: 4 threads on 2 cores).
+NODE_THREADS = max(1, len(os.sched_getaffinity(0)) // 2)
 
 # What the test changes in the README's recipe: one process per node, this machine, a free port,
 # the test's run directory.
@@ -203,7 +206,7 @@ def run_nodes(
     for node in (0, 1):
         cwd = tmp / f"node{node}"
         cwd.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "PYTHONPATH": path}
+        env = {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": str(NODE_THREADS)}
         if node == 1:
             env.update(WRITES_LOG=str(writes), WRITES_UNDER=str(run_dir))
         with open(cwd / "out.log", "w") as out:

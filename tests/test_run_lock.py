@@ -23,8 +23,6 @@ import pytest
 from motion_rvq.runs.lock import RUN_LOCK, STALE_AFTER_S, RunDirLocked, RunLock, own_file, read_holder
 from motion_rvq.training.checkpoints import load_checkpoint, no_space_left
 
-QUICK = ["callbacks.num_render_motions=0", "trainer.enable_model_summary=false", "eval_train_split=false"]
-
 
 def last_line(text: str) -> str:
     lines = [ln for ln in text.strip().splitlines() if ln.strip() and not ln.startswith("[")]
@@ -78,7 +76,7 @@ def two_trainings(commands, tiny_training) -> dict:
     of what the first computes."""
     cwd = commands.fresh_dir()
     run_dir = cwd / "run"
-    args = [*tiny_training, *QUICK, "trainer.max_steps=5", f"hydra.run.dir={run_dir}"]
+    args = [*tiny_training, "trainer.max_steps=5", f"hydra.run.dir={run_dir}"]  # no pictures, no train split
     start = time.perf_counter()
     procs = [
         commands.popen(

@@ -15,11 +15,10 @@ from shared_runs import SMOKE_RUN, copy_run
 def train(commands, tiny_training):
     """train(*overrides, steps=12, check=True, cwd=None) -> the finished `motion-rvq-train` run,
     tiny, from an empty directory (`.run_dir` is where it wrote); no validation pictures and no
-    train-split figure, which these tests do not read (the smoke run has both)."""
+    train-split figure (tiny_training), which these tests do not read (the smoke run has both)."""
 
     def run(*overrides: str, steps: int = 12, check: bool = True, cwd: Path | None = None):
-        quick = ["callbacks.num_render_motions=0", "eval_train_split=false"]
-        tiny = [*tiny_training, *quick, f"trainer.max_steps={steps}"]
+        tiny = [*tiny_training, f"trainer.max_steps={steps}"]
         return commands("motion-rvq-train", *tiny, *overrides, check=check, cwd=cwd)
 
     return run
@@ -125,13 +124,21 @@ def straight_run(train) -> Path:
     return train(steps=12).run_dir
 
 
+@pytest.fixture(scope="module")
+def first_run(train) -> Path:
+    """A tiny run of 8 steps with a checkpoint every 2 steps, the first part of the resumed ones:
+    its last.ckpt is at step 8, the end of an epoch (4 batches each), and its previous.ckpt at
+    step 6, mid-epoch (both written at the end of a training batch, as every checkpoint is)."""
+    return train("callbacks.checkpoint.every_n_train_steps=2", steps=8).run_dir
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("first_steps", [8, 6])  # the end of an epoch (4 batches each) and mid-epoch
-def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, straight_run, first_steps):
-    straight = straight_run
-    first = train(steps=first_steps).run_dir
-    resumed = train(f"ckpt_path={first / 'checkpoints' / 'last.ckpt'}", steps=12).run_dir
-    assert_same_run(straight, resumed)
+@pytest.mark.parametrize(("name", "first_steps"), [("last.ckpt", 8), ("previous.ckpt", 6)])
+def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, straight_run, first_run, name,
+                                                                      first_steps):  # fmt: skip
+    assert state(first_run, name)["global_step"] == first_steps
+    resumed = train(f"ckpt_path={first_run / 'checkpoints' / name}", steps=12).run_dir
+    assert_same_run(straight_run, resumed)
 
 
 @pytest.mark.slow
