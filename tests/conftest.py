@@ -15,6 +15,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,6 +25,23 @@ import numpy as np
 import pytest
 import torch
 from shared_runs import smoke_run, smoke_sweep  # noqa: F401 (fixtures: pytest finds them here)
+
+MAX_WORKERS = 8  # more workers would mostly repeat the session's shared runs (smoke_run, data_cache)
+
+# The suite runs in pytest-xdist workers (pyproject's addopts: `-n auto --dist loadfile`). Each
+# worker, and every command it starts, gets its share of the cores: two workers of two threads
+# each on two cores spend their time waiting on each other (16 min against 10 on 2 cores).
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    _share = max(1, len(os.sched_getaffinity(0)) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
+    os.environ["OMP_NUM_THREADS"] = str(_share)
+    torch.set_num_threads(_share)
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """`-n auto`: one worker per core this process may run on (its affinity, not the machine's
+    count), at most MAX_WORKERS."""
+    return max(1, min(len(os.sched_getaffinity(0)), MAX_WORKERS))
+
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -174,6 +192,38 @@ class Commands:
                 f"{command} {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
             )
         return Ran(proc, cwd)
+
+    def together(
+        self, *calls: tuple[str, ...], check: bool = True, timeout: float = 600, env: dict | None = None
+    ) -> list[Ran]:
+        """Run each call, `(command, *args)`, as `__call__` does (from a fresh empty directory
+        of its own), all at once, and return them in order once every one has ended. For commands
+        that do not depend on one another: on 2 cores their starts (the imports, most of a short
+        command's time) overlap, and each computes what it would alone."""
+        started = []
+        try:
+            for command, *args in calls:
+                cwd, out, err = self.fresh_dir(), tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+                proc = self.popen(command, *args, cwd=cwd, stdout=out, stderr=err, text=True,
+                                  env={**os.environ, **(env or {})})  # fmt: skip
+                started.append((command, args, cwd, proc, out, err))
+            deadline, ran = time.monotonic() + timeout, []
+            for command, args, cwd, proc, out, err in started:
+                proc.wait(timeout=max(deadline - time.monotonic(), 1))
+                out.seek(0), err.seek(0)
+                done = subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
+                if check and proc.returncode != 0:
+                    raise AssertionError(
+                        f"{command} {' '.join(args)} failed ({proc.returncode}):\n{done.stderr[-3000:]}"
+                    )
+                ran.append(Ran(done, cwd))
+            return ran
+        finally:
+            for _, _, _, proc, out, err in started:
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+                out.close(), err.close()
 
     def popen(self, command: str, *args: str, cwd: Path, **kwargs) -> subprocess.Popen:
         """Start `command ARGS` in `cwd` and return at once (for signals and kills)."""

@@ -16,8 +16,10 @@ import torch
 @pytest.fixture(scope="module")
 def trained(commands, smoke_run, data_cache) -> dict[str, Path]:
     ckpt = smoke_run[1] / "checkpoints" / "last.ckpt"
-    evaluated = commands("motion-rvq-eval", "data=synthetic", f"ckpt_path={ckpt}", "repeats=3")
-    tokens = commands("motion-rvq-tokenize", "data=synthetic", f"ckpt_path={ckpt}", "out_dir=tokens")
+    evaluated, tokens = commands.together(  # at once, each from its own empty directory
+        ("motion-rvq-eval", "data=synthetic", f"ckpt_path={ckpt}", "repeats=3"),
+        ("motion-rvq-tokenize", "data=synthetic", f"ckpt_path={ckpt}", "out_dir=tokens"),
+    )
     return {"data": data_cache, "ckpt": ckpt, "eval": evaluated.run_dir, "tokens": tokens.cwd / "tokens"}
 
 
@@ -145,30 +147,37 @@ def test_a_state_dict_that_does_not_fit_the_config_lists_the_keys(trained, tmp_p
         load_tokenizer(bad)
 
 
-def test_missing_ckpt_path_is_a_clear_error(trained, compose, commands, tmp_path):
+@pytest.fixture(scope="module")
+def refused(trained, commands, tmp_path_factory) -> dict:
+    """motion-rvq-eval of a checkpoint that does not exist and motion-rvq-tokenize of a truncated
+    one, run at once (each from its own empty directory)."""
+    root = tmp_path_factory.mktemp("refused")
+    missing, truncated, out_dir = root / "nowhere.ckpt", root / "truncated.ckpt", root / "o"
+    truncated.write_bytes(trained["ckpt"].read_bytes()[:1000])
+    eval_missing, tokenize_truncated = commands.together(
+        ("motion-rvq-eval", "data=synthetic", f"ckpt_path={missing}"),
+        ("motion-rvq-tokenize", "data=synthetic", f"ckpt_path={truncated}", f"out_dir={out_dir}"),
+        check=False,
+    )
+    return {"missing": missing, "eval": eval_missing, "truncated": truncated, "tokenize": tokenize_truncated,
+            "out_dir": out_dir}  # fmt: skip
+
+
+def test_missing_ckpt_path_is_a_clear_error(refused, compose, tmp_path):
     from motion_rvq.cli.eval import run_eval
     from motion_rvq.protocol import EvalConfigError
 
     with pytest.raises(EvalConfigError, match="ckpt_path is required"):
         run_eval(compose("eval", "data=synthetic"), tmp_path)
-    missing = tmp_path / "nowhere.ckpt"
-    proc = commands("motion-rvq-eval", "data=synthetic", f"ckpt_path={missing}", check=False)
+    missing, proc = refused["missing"], refused["eval"]
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(missing) in lines[0] and "does not exist" in lines[0]
 
 
-def test_a_truncated_checkpoint_gives_one_line_naming_the_file(trained, commands, tmp_path):
-    truncated = tmp_path / "truncated.ckpt"
-    truncated.write_bytes(trained["ckpt"].read_bytes()[:1000])
-    proc = commands(
-        "motion-rvq-tokenize",
-        "data=synthetic",
-        f"ckpt_path={truncated}",
-        f"out_dir={tmp_path / 'o'}",
-        check=False,
-    )
+def test_a_truncated_checkpoint_gives_one_line_naming_the_file(refused):
+    truncated, proc = refused["truncated"], refused["tokenize"]
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(truncated) in lines[0] and "cannot be read" in lines[0]
-    assert not (tmp_path / "o" / "index.json").exists()
+    assert not (refused["out_dir"] / "index.json").exists()

@@ -150,7 +150,11 @@ def test_known_overrides_and_sweeps_pass_the_command_line_check():
 
 
 def test_a_bad_config_exits_before_training_with_one_line(commands):
-    proc = commands("motion-rvq-train", "data=synthetic", "model.num_quantizers=0", check=False)
+    proc, unknown = commands.together(
+        ("motion-rvq-train", "data=synthetic", "model.num_quantizers=0"),
+        ("motion-rvq-train", "model.codebook=512"),
+        check=False,
+    )
     run_dir = proc.run_dir
     assert proc.returncode != 0
     assert (
@@ -160,9 +164,8 @@ def test_a_bad_config_exits_before_training_with_one_line(commands):
     assert "Traceback" not in proc.stderr
     assert not (run_dir / "checkpoints").exists() and not (run_dir / "tensorboard").exists()
     assert json.loads((run_dir / "metrics.json").read_text())["status"] == "failed"
-    proc = commands("motion-rvq-train", "model.codebook=512", check=False)
-    assert proc.returncode == 2 and "unknown key 'codebook' in model" in last_line(proc)
-    assert len(proc.stderr.strip().splitlines()) == 1
+    assert unknown.returncode == 2 and "unknown key 'codebook' in model" in last_line(unknown)
+    assert len(unknown.stderr.strip().splitlines()) == 1
 
 
 def test_a_feature_dim_that_does_not_match_the_data_names_the_key(run):

@@ -57,15 +57,20 @@ def split_line(name: str, source: Path) -> str:
     return str(source.with_suffix("")) if name == "ABS" else name
 
 
-@pytest.fixture
-def plain(tmp_path: Path) -> Path:
+def make_plain(root: Path) -> Path:
+    """root/data/plain, three motions a split, and root/data/outside/evil.npy a real motion."""
     data = write_plain_data(
-        tmp_path / "data" / "plain", {s: [f"{s}{i}" for i in range(3)] for s in ("train", "val", "test")}
+        root / "data" / "plain", {s: [f"{s}{i}" for i in range(3)] for s in ("train", "val", "test")}
     )
-    outside = tmp_path / "data" / "outside"  # what data/plain/new_joint_vecs/../../outside/evil.npy is
+    outside = root / "data" / "outside"  # what data/plain/new_joint_vecs/../../outside/evil.npy is
     outside.mkdir()
     shutil.copy(data / "new_joint_vecs" / "train0.npy", outside / "evil.npy")
     return data
+
+
+@pytest.fixture
+def plain(tmp_path: Path) -> Path:
+    return make_plain(tmp_path)
 
 
 # ------------------------------------------------------------------------- names
@@ -100,14 +105,35 @@ def test_a_split_name_that_escapes_is_an_error_naming_file_line_and_name(plain, 
     assert not (plain / "Mean.npy").exists()
 
 
-def test_train_refuses_an_escaping_split_name_in_one_line(commands, plain):
+@pytest.fixture(scope="module")
+def refusals(commands, tmp_path_factory) -> dict:
+    """The training command refusing its data, both at once (each from its own empty directory):
+    `plain` data whose train split names ../../outside/evil, and a data dir whose parent does
+    not exist."""
+    root = tmp_path_factory.mktemp("refusals")
+    plain, missing = make_plain(root / "escaping"), root / "missing" / "no" / "such" / "synthetic"
     (plain / "train.txt").write_text("train0\n../../outside/evil\n")
     before = files_under(plain.parent)
-    ran = commands("motion-rvq-train", *TRAIN, "data.builder=null", f"data.data_dir={plain}", check=False)
+    escaping, no_parent = commands.together(
+        ("motion-rvq-train", *TRAIN, "data.builder=null", f"data.data_dir={plain}"),
+        ("motion-rvq-train", *TRAIN, f"data.data_dir={missing}"),
+        check=False,
+    )
+    return {
+        "plain": plain,
+        "before": before,
+        "escaping": escaping,
+        "missing": missing,
+        "no_parent": no_parent,
+    }
+
+
+def test_train_refuses_an_escaping_split_name_in_one_line(refusals):
+    plain, ran = refusals["plain"], refusals["escaping"]
     assert ran.returncode != 0
     line = one_line(ran.stderr)
     assert f"{plain / 'train.txt'}, line 2" in line and "'../../outside/evil'" in line, line
-    assert files_under(plain.parent) == before
+    assert files_under(plain.parent) == refusals["before"]
     assert not list(ran.cwd.glob("outputs/**/*.ckpt"))
 
 
@@ -133,13 +159,12 @@ def test_building_the_data_says_where_on_first_use(trained):
     assert not trained["cache"].exists()  # built where data.data_dir said, nothing in the cache
 
 
-def test_a_data_dir_whose_parent_does_not_exist_is_rejected_before_training(commands, tmp_path):
-    missing = tmp_path / "no" / "such" / "synthetic"
-    ran = commands("motion-rvq-train", *TRAIN, f"data.data_dir={missing}", check=False)
+def test_a_data_dir_whose_parent_does_not_exist_is_rejected_before_training(refusals):
+    missing, ran = refusals["missing"], refusals["no_parent"]
     assert ran.returncode != 0
     line = one_line(ran.stderr)
     assert f"data.data_dir='{missing}'" in line and "nor its parent" in line, line
-    assert not (tmp_path / "no").exists()
+    assert not missing.parent.parent.exists()  # .../missing/no
     assert not list(ran.cwd.glob("outputs/**/*.ckpt"))
 
 

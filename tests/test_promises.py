@@ -150,14 +150,26 @@ def test_eval_with_random_crops_repeats_20_times_and_reports_their_interval(comm
     assert result["mpjpe_mm_ci95"] == pytest.approx(1.96 * float(repeats.std()) / math.sqrt(20), rel=1e-6)
 
 
-@pytest.mark.parametrize("split", ["train", "val", "all"])
-def test_tokenize_writes_every_motion_of_the_split(commands, checkpoint, data_cache, split):
+SPLITS = ("train", "val", "all")
+
+
+@pytest.fixture(scope="module")
+def tokenized(commands, checkpoint) -> dict[str, Path]:
+    """{split: the out_dir of `motion-rvq-tokenize ... split=<split> out_dir=tokens`}, relative to
+    where the user is; the three commands run at once, each from its own empty directory."""
+    ran = commands.together(*(
+        ("motion-rvq-tokenize", f"ckpt_path={checkpoint}", "data=synthetic", "out_dir=tokens", f"split={split}")
+        for split in SPLITS
+    ))  # fmt: skip
+    return {split: r.cwd / "tokens" for split, r in zip(SPLITS, ran, strict=True)}
+
+
+@pytest.mark.parametrize("split", SPLITS)
+def test_tokenize_writes_every_motion_of_the_split(tokenized, data_cache, split):
     from datamodules.dataset import read_split
     from motion_rvq.inference import load_tokens
 
-    ran = commands("motion-rvq-tokenize", f"ckpt_path={checkpoint}", "data=synthetic", "out_dir=tokens",
-                   f"split={split}")  # fmt: skip
-    out = ran.cwd / "tokens"  # out_dir relative to where the user is
+    out = tokenized[split]
     index = json.loads((out / "index.json").read_text())
     data = data_cache / "synthetic"
     roles = ["train", "val", "test"] if split == "all" else [split]
@@ -282,11 +294,12 @@ def test_a_checkpoint_that_needs_pickle_is_refused_everywhere_and_never_unpickle
     config = run / "config.yaml"
     config.write_text(config.read_text().replace(str(checkpoint.parent.parent), str(run)))
     shutil.copy(bad, run / "checkpoints" / "last.ckpt")
-    refused = {
-        "ckpt_path": commands("motion-rvq-train", *tiny_training, f"ckpt_path={bad}", check=False),
-        "resume": commands("motion-rvq-train", f"resume={run}", check=False),
-        "eval": commands("motion-rvq-eval", f"ckpt_path={bad}", "data=synthetic", check=False),
-    }
+    refused = dict(zip(("ckpt_path", "resume", "eval"), commands.together(
+        ("motion-rvq-train", *tiny_training, f"ckpt_path={bad}"),
+        ("motion-rvq-train", f"resume={run}"),
+        ("motion-rvq-eval", f"ckpt_path={bad}", "data=synthetic"),
+        check=False,
+    ), strict=True))  # fmt: skip
     for how, ran in refused.items():
         lines = error_lines(ran.stderr)
         assert ran.returncode != 0 and len(lines) == 1, (how, ran.stderr[-2000:])

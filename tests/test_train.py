@@ -118,27 +118,42 @@ def assert_same_run(a: Path, b: Path) -> None:
     }
 
 
-@pytest.fixture(scope="module")
-def straight_run(train) -> Path:
-    """An uninterrupted tiny run of 12 steps, the reference of the resumed ones."""
-    return train(steps=12).run_dir
+FIRST = {"last.ckpt": 8, "previous.ckpt": 6}  # the end of an epoch (4 batches each), and mid-epoch
 
 
 @pytest.fixture(scope="module")
-def first_run(train) -> Path:
-    """A tiny run of 8 steps with a checkpoint every 2 steps, the first part of the resumed ones:
-    its last.ckpt is at step 8, the end of an epoch (4 batches each), and its previous.ckpt at
-    step 6, mid-epoch (both written at the end of a training batch, as every checkpoint is)."""
-    return train("callbacks.checkpoint.every_n_train_steps=2", steps=8).run_dir
+def straight_and_first(commands, tiny_training) -> tuple[Path, Path]:
+    """The run directories of two tiny runs, trained at once: an uninterrupted run of 12 steps,
+    the reference of the resumed ones, and their first part, 8 steps with a checkpoint every 2
+    steps: its last.ckpt at step 8 and its previous.ckpt at step 6 (FIRST; both written at the
+    end of a training batch, as every checkpoint is)."""
+    straight, first = commands.together(
+        ("motion-rvq-train", *tiny_training, "trainer.max_steps=12"),
+        ("motion-rvq-train", *tiny_training, "trainer.max_steps=8",
+         "callbacks.checkpoint.every_n_train_steps=2"),
+    )  # fmt: skip
+    return straight.run_dir, first.run_dir
+
+
+@pytest.fixture(scope="module")
+def resumed_runs(commands, tiny_training, straight_and_first) -> dict[str, Path]:
+    """{checkpoint of the first part: the run directory of the 12-step run resumed from it}, the
+    two resumed at once."""
+    first = straight_and_first[1] / "checkpoints"
+    ran = commands.together(*(
+        ("motion-rvq-train", *tiny_training, "trainer.max_steps=12", f"ckpt_path={first / name}") for name in FIRST
+    ))  # fmt: skip
+    return {name: r.run_dir for name, r in zip(FIRST, ran, strict=True)}
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("name", "first_steps"), [("last.ckpt", 8), ("previous.ckpt", 6)])
-def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(train, straight_run, first_run, name,
-                                                                      first_steps):  # fmt: skip
-    assert state(first_run, name)["global_step"] == first_steps
-    resumed = train(f"ckpt_path={first_run / 'checkpoints' / name}", steps=12).run_dir
-    assert_same_run(straight_run, resumed)
+@pytest.mark.parametrize("name", FIRST)
+def test_a_resumed_run_ends_bitwise_identical_to_the_uninterrupted_run(
+    straight_and_first, resumed_runs, name
+):
+    straight_run, first_run = straight_and_first
+    assert state(first_run, name)["global_step"] == FIRST[name]
+    assert_same_run(straight_run, resumed_runs[name])
 
 
 @pytest.mark.slow
