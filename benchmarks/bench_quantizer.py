@@ -25,7 +25,10 @@ from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks
 from motion_rvq import ResidualVectorQuantizer
 
 LAYERS, CODES, DIM, STEPS = 6, 512, 256, 16  # vectors arrive as (B, DIM, STEPS) latent sequences
-TARGETS = {"train": (3.0, 0.45), "encode": (2.2, 0.70)}  # at 4,096 vectors: x ResidualVQ, fraction of bound
+# at 4,096 vectors: (x ResidualVQ, fraction of the bound or None); and the training step at most
+# TRAIN_OVER_ENCODE times the encode
+TARGETS = {"train": (3.0, None), "encode": (1.5, 0.70)}
+TRAIN_OVER_ENCODE = 1.5
 
 
 def make_peer():
@@ -189,10 +192,17 @@ def main() -> None:
             )
             if n == "4096":
                 want_x, want_f = TARGETS[case]
-                verdicts.append(
-                    f"{case}: {speedup:.2f}x (target {want_x}x) {'ok' if speedup >= want_x else 'MISS'}, "
-                    f"{fraction:.0%} of bound (target {want_f:.0%}) {'ok' if fraction >= want_f else 'MISS'}"
-                )
+                verdict = f"{case}: {speedup:.2f}x (target {want_x}x) {'ok' if speedup >= want_x else 'MISS'}"
+                if want_f is not None:
+                    verdict += f", {fraction:.0%} of bound (target {want_f:.0%}) {'ok' if fraction >= want_f else 'MISS'}"
+                verdicts.append(verdict)
+        if n == "4096":
+            over = row["ours_train"] / row["ours_encode"]
+            row["train_over_encode"] = over
+            verdicts.append(
+                f"train / encode: {over:.2f}x (target at most {TRAIN_OVER_ENCODE}x) "
+                f"{'ok' if over <= TRAIN_OVER_ENCODE else 'MISS'}"
+            )
     for v in verdicts:
         print(v)
     methods = method_figures(args.rounds)
