@@ -126,14 +126,14 @@ def whole_files(run_dir: Path) -> list[str]:
     return bad
 
 
+def parse_events(lines) -> list[tuple[str, str]]:
+    """(event, value) of each probe log line (`event value [time]`); others are skipped."""
+    return [(parts[0], parts[1]) for parts in (line.split() for line in lines) if len(parts) >= 2]
+
+
 def probe_events(log: Path) -> list[tuple[str, str]]:
-    if not log.exists():
-        return []
-    return [
-        (parts[0], parts[1])
-        for parts in (line.split() for line in log.read_text().splitlines())
-        if len(parts) >= 2
-    ]
+    """Every event of the probe log so far (the last line too, ended or not)."""
+    return parse_events(log.read_text().splitlines()) if log.exists() else []
 
 
 class ProbeTail:
@@ -157,7 +157,7 @@ class ProbeTail:
             return False
         self.offset += len(chunk)
         *lines, self.rest = (self.rest + chunk).split(b"\n")
-        new = [(p[0], p[1]) for p in (line.decode().split() for line in lines) if len(p) >= 2]
+        new = parse_events(line.decode() for line in lines)
         self.events.extend(new)
         return bool(new)
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from cores import worker_cores
 from shared_runs import smoke_run, smoke_sweep  # noqa: F401 (fixtures: pytest finds them here)
 
 MAX_WORKERS = 8  # more workers would mostly repeat the session's shared runs (smoke_run, data_cache)
@@ -32,9 +33,8 @@ MAX_WORKERS = 8  # more workers would mostly repeat the session's shared runs (s
 # worker, and every command it starts, gets its share of the cores: two workers of two threads
 # each on two cores spend their time waiting on each other (16 min against 10 on 2 cores).
 if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
-    _share = max(1, len(os.sched_getaffinity(0)) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
-    os.environ["OMP_NUM_THREADS"] = str(_share)
-    torch.set_num_threads(_share)
+    os.environ["OMP_NUM_THREADS"] = str(worker_cores())
+    torch.set_num_threads(worker_cores())
 
 
 def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
@@ -152,6 +152,13 @@ class Ran:
         return found[0]
 
 
+def checked(ran: Ran, command: str, args, check: bool) -> Ran:
+    """`ran`; with `check`, a non-zero exit fails with the end of its stderr."""
+    if check and ran.returncode != 0:
+        raise AssertionError(f"{command} {' '.join(args)} failed ({ran.returncode}):\n{ran.stderr[-3000:]}")
+    return ran
+
+
 class Commands:
     """The project's commands run as a user types them: `motion-rvq-train ARGS` from an empty
     working directory (a fresh one under the session's tmp dir unless `cwd` is given), with no
@@ -187,11 +194,7 @@ class Commands:
             cwd=cwd,
             env={**os.environ, **(env or {})},
         )
-        if check and proc.returncode != 0:
-            raise AssertionError(
-                f"{command} {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
-            )
-        return Ran(proc, cwd)
+        return checked(Ran(proc, cwd), command, args, check)
 
     def together(
         self, *calls: tuple[str, ...], check: bool = True, timeout: float = 600, env: dict | None = None
@@ -212,11 +215,7 @@ class Commands:
                 proc.wait(timeout=max(deadline - time.monotonic(), 1))
                 out.seek(0), err.seek(0)
                 done = subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read())
-                if check and proc.returncode != 0:
-                    raise AssertionError(
-                        f"{command} {' '.join(args)} failed ({proc.returncode}):\n{done.stderr[-3000:]}"
-                    )
-                ran.append(Ran(done, cwd))
+                ran.append(checked(Ran(done, cwd), command, args, check))
             return ran
         finally:
             for _, _, _, proc, out, err in started:

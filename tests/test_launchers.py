@@ -16,6 +16,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from cores import cores_each
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
@@ -92,7 +93,7 @@ def signalled_sweep(tmp_path_factory, commands) -> dict:
     tests = str(Path(__file__).resolve().parent)
     env = {"PYTHONPATH": os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p)}
     # the two jobs run at once here: each its half of the cores, as each SLURM job has cores of its own
-    env["OMP_NUM_THREADS"] = str(max(1, len(os.sched_getaffinity(0)) // 2))
+    env["OMP_NUM_THREADS"] = str(cores_each(2))
     first = commands("motion-rvq-train", *argv, cwd=root / "cwd", check=False, env=env)
     first_logs = job_logs(sw)
     first = {

@@ -26,6 +26,7 @@ from pathlib import Path
 import lightning as L
 import pytest
 import torch
+from cores import cores_each
 from readme_commands import snippets
 
 from motion_rvq.runs.ddp import GLOO_TIMEOUT_S
@@ -36,7 +37,7 @@ CPU = ["trainer.accelerator=cpu", "trainer.precision=32-true"]  # the recipe's G
 HANG_GUARD_S = 300  # a run that takes longer has hung (not a figure)
 # Each "node" gets its half of this machine's cores, as if it were a machine of its own (two
 # nodes of the default intra-op threads would each use every core: 4 threads on 2 cores).
-NODE_THREADS = max(1, len(os.sched_getaffinity(0)) // 2)
+NODE_THREADS = cores_each(2)
 
 # What the test changes in the README's recipe: one process per node, this machine, a free port,
 # the test's run directory.
