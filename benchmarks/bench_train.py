@@ -101,10 +101,12 @@ class PartTimer(L.Callback):
 
         quantizer.register_forward_pre_hook(pre)
         quantizer.register_forward_hook(post)
-        module.log_dict = self._timed(module.log_dict, "log_in_step")
-
-    def attach_logger(self, logger: RunLogger) -> None:
-        logger.log_metrics = self._timed(logger.log_metrics, "log_write")
+        module.log = self._timed(module.log, "log_in_step")
+        scalars = module._scalars
+        scalars.record = self._timed(scalars.record, "log_in_step")
+        # written in the module's on_train_batch_end, after this callback's: counted in `log_write`
+        # when the next step starts, and taken out of its `data`
+        scalars.flush = self._timed(scalars.flush, "log_write")
 
     def _timed(self, original, key: str):
         """`original`, with the time spent in it added to self._t[key]."""
@@ -122,8 +124,10 @@ class PartTimer(L.Callback):
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
         now = time.perf_counter()
+        written = self._t.get("log_write", 0.0)  # the previous step's scalars, after its end
         if "end" in self._t and self._keep(trainer):
-            self.parts["data"].append(now - self._t["end"])
+            self.parts["data"].append(now - self._t["end"] - written)
+            self.parts["logging"][-1] += written
         self._t.update(start=now, log_in_step=0.0, log_write=0.0)
         self._quantizer = 0.0
 
@@ -140,8 +144,8 @@ class PartTimer(L.Callback):
             self.parts["forward"].append(t["fwd_end"] - t["start"] - self._quantizer - t["log_in_step"])
             self.parts["quantizer"].append(self._quantizer)
             self.parts["backward"].append(t["bwd_end"] - t["fwd_end"])
-            self.parts["optimizer"].append(now - t["bwd_end"] - t["log_write"])
-            self.parts["logging"].append(t["log_in_step"] + t["log_write"])
+            self.parts["optimizer"].append(now - t["bwd_end"])
+            self.parts["logging"].append(t["log_in_step"])
             self.parts["step"].append(now - t["start"])
         self._t["end"] = now
 
@@ -199,6 +203,54 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
     return out
 
 
+def logging_figures(keys: int = 21, steps: int = 300, rounds: int = 2) -> dict[str, float]:
+    """Host seconds per step of writing `keys` scalars every step to TensorBoard, through
+    Lightning's `self.log_dict` against through `StepScalars` (what the module does), from fits of
+    a one-layer model (nothing else to time) minus a fit that logs nothing; interleaved, the best
+    of `rounds` each."""
+    from motion_rvq.training.scalars import StepScalars
+
+    class Tiny(L.LightningModule):
+        def __init__(self, how: str) -> None:
+            super().__init__()
+            self.layer, self.how, self.scalars = nn.Linear(4, 4), how, StepScalars()
+
+        def training_step(self, batch, batch_idx):
+            loss = self.layer(batch[0]).square().mean()
+            values = {f"train/k{i}": loss.detach() * i for i in range(keys)}
+            if self.how == "self.log":
+                self.log_dict(values, on_step=True, on_epoch=False, batch_size=8)
+            elif self.how == "StepScalars":
+                self.scalars.record(self.trainer, self.global_step, values, {})
+            return loss
+
+        def on_train_batch_end(self, outputs, batch, batch_idx):
+            self.scalars.flush(self.trainer, before=self.global_step)
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.01)
+
+    data = torch.utils.data.DataLoader(
+        torch.utils.data.TensorDataset(torch.randn(8 * steps, 4)), batch_size=8
+    )
+    best: dict[str, float] = {}
+    for _ in range(rounds):
+        for how in ("none", "self.log", "StepScalars"):
+            trainer = L.Trainer(
+                max_steps=steps,
+                logger=RunLogger(save_dir=tempfile.mkdtemp(prefix="bench_log_"), name="tb", version=""),
+                log_every_n_steps=1,
+                enable_checkpointing=False,
+                enable_progress_bar=False,
+                enable_model_summary=False,
+                accelerator="cpu",
+            )
+            start = time.perf_counter()
+            trainer.fit(Tiny(how), train_dataloaders=data)
+            best[how] = min(best.get(how, float("inf")), (time.perf_counter() - start) / steps)
+    return {how: best[how] - best["none"] for how in ("self.log", "StepScalars")}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=12)
@@ -242,7 +294,6 @@ def main() -> None:
     timer = PartTimer(skip=args.warmup)
     timer.attach(module)
     logger = RunLogger(save_dir=str(work), name="tensorboard", version="", default_hp_metric=False)
-    timer.attach_logger(logger)
     trainer = L.Trainer(
         max_steps=args.warmup + args.steps,
         logger=logger,
@@ -262,6 +313,7 @@ def main() -> None:
     backend = None if args.compile_backend == "none" else args.compile_backend
     bare = bare_step_figures(args.batch, args.frames, args.rounds, backend)
     rates.append(gemm_rate())
+    logs = logging_figures()
     rate = max(rates)
 
     med = {k: statistics.median(v) for k, v in timer.parts.items() if v}
@@ -295,6 +347,11 @@ def main() -> None:
             else ""
         )
     )
+    print(
+        f"writing 21 scalars to TensorBoard every step costs {logs['StepScalars'] * 1e3:.1f} ms of host time "
+        f"per step as the module does (StepScalars) against {logs['self.log'] * 1e3:.1f} ms through "
+        f"Lightning's self.log_dict"
+    )
     print(f"CPU: {cpu_model()}")
     if args.json:
         Path(args.json).write_text(
@@ -308,6 +365,7 @@ def main() -> None:
                     "frames_per_s": frames / whole,
                     "of_bound": bound / whole,
                     "bare_step_s": bare,
+                    "logging_21_scalars_s": logs,
                 },
                 indent=2,
             )

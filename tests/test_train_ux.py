@@ -334,3 +334,49 @@ def test_log_records_print_above_a_live_rich_bar(capsys):
         log.removeHandler(handler)
     assert "a line of its own" in screen.getvalue()  # printed by rich, above the bar
     assert "a line of its own" not in capsys.readouterr().out  # not written past rich onto the bar
+
+
+def test_step_scalars_reach_tensorboard_at_every_step_with_one_self_log(tmp_path, compose):
+    """With log_every_n_steps=3 and gradient accumulation, every optimizer step's scalars are
+    written once, at their own step, with the last micro-batch's values (as the callbacks saw
+    them in callback_metrics), the last steps on train end; Lightning's self.log only carries
+    the progress bar's loss."""
+    import lightning as L
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from motion_rvq.training.logging import RunLogger
+    from motion_rvq.training.module import RVQVAEModule
+
+    seen: dict[int, float] = {}
+    keys = []
+
+    class Watch(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            if batch_idx % 2 == 1:  # the micro-batch that ended an optimizer step
+                seen[trainer.global_step - 1] = float(trainer.callback_metrics["train/loss"])
+            keys.append(sorted(pl_module.trainer._results.keys()))
+
+    cfg = compose("train", *SMOKE, "model.quantization_dropout=0.0", outside_run=True)
+    trainer = L.Trainer(
+        max_steps=7,
+        accumulate_grad_batches=2,
+        log_every_n_steps=3,
+        logger=RunLogger(save_dir=str(tmp_path), name="tb", version=""),
+        enable_progress_bar=False,
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        callbacks=[Watch()],
+    )
+    module = RVQVAEModule(model=OmegaConf.to_container(cfg.model, resolve=True))
+    trainer.fit(module, datamodule=instantiate(cfg.data, _convert_="all"))
+    scalars = read_tensorboard(tmp_path / "tb")["scalars"]
+    loss = scalars["train/loss"]
+    assert [s for s, _ in loss] == list(range(7))
+    assert dict(loss) == pytest.approx(seen, rel=1e-6)
+    layers = module.model.num_quantizers
+    assert {f"train/perplexity_q{i}" for i in range(layers)} <= set(scalars)
+    assert [s for s, _ in scalars["train/active_quantizers"]] == list(range(7))
+    assert all(v == layers for _, v in scalars["train/active_quantizers"])
+    assert all(k == ["training_step.loss"] for k in keys), keys[0]

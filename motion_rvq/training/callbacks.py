@@ -53,7 +53,8 @@ class MetricsJson(L.Callback):
     def on_train_batch_end(
         self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
-        self.train_metrics = scalar_metrics(trainer.callback_metrics, ("train/",))
+        # the latest step's tensors, read back only when metrics.json is written
+        self.train_metrics = {k: v for k, v in trainer.callback_metrics.items() if k.startswith("train/")}
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.is_global_zero:
@@ -65,7 +66,10 @@ class MetricsJson(L.Callback):
         write_metrics(self.path, "running", trainer.global_step, self.collect(trainer))
 
     def collect(self, trainer: L.Trainer) -> dict[str, Any]:
-        return {**self.train_metrics, **scalar_metrics(trainer.callback_metrics, ("val/",))}
+        return {
+            **scalar_metrics(self.train_metrics, ("train/",)),
+            **scalar_metrics(trainer.callback_metrics, ("val/",)),
+        }
 
 
 class ValidateAtEnd(L.Callback):

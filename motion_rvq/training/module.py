@@ -29,13 +29,15 @@ from motion_rvq.metrics import (
 )
 from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import QuantizerStats, code_perplexity, code_usage
+from motion_rvq.training.scalars import StepScalars
 
 LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
 # validation: each term's sum over the set and what it is a mean over (frames, frame pairs, latent steps)
 VAL_TERMS = {"rec": "frames", "global": "frames", "vel": "pairs", "commit": "steps"}
-# Logged with the scalars, Lightning takes it as their TensorBoard step (and then adds no `epoch`
-# scalar): the optimizer steps done when they were measured, the number checkpoints and images
-# carry too. Validation at step 5 is the model after 5 updates; so is train/loss at step 5.
+# Logged with the validation scalars, Lightning takes it as their TensorBoard step (and then adds
+# no `epoch` scalar): the optimizer steps done when they were measured, the number checkpoints and
+# images carry too, and the step the training scalars are written at (StepScalars). Validation at
+# step 5 is the model after 5 updates; so is train/loss at step 5.
 LOG_STEP = "step"
 # A validation batch's key (set on the host): its motions are those the evaluation protocol keeps.
 PROTOCOL_KEPT = "protocol_kept"
@@ -167,6 +169,7 @@ class RVQVAEModule(L.LightningModule):
         self._fid_now = False
         self._compiled_step = None
         self._last_loss: dict[str, Tensor] | None = None
+        self._scalars = StepScalars()  # the training step's scalars, to the loggers
 
     def configure_model(self) -> None:
         """Compile the whole step (`_model_step`: RVQVAE forward, quantizer and loss), once, in each
@@ -227,26 +230,24 @@ class RVQVAEModule(L.LightningModule):
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         _, stats, active, total, parts, _ = self._forward(batch)
         self._last_loss = parts  # checked for finiteness before the optimizer step, not here
-        logs = {f"train/{k}": parts[k] for k in LOSS_TERMS}
-        logs["train/active_quantizers"] = float(active)
+        device = {f"train/{k}": parts[k] for k in LOSS_TERMS}
         for i, counts in enumerate(stats.counts):
-            logs[f"train/perplexity_q{i}"] = code_perplexity(counts)
-            logs[f"train/usage_q{i}"] = code_usage(counts)
-        logs["train/lr"] = (
-            self.optimizers().param_groups[0]["lr"] if self._trainer is not None else self.optim_cfg["lr"]
-        )
-        logs[LOG_STEP] = float(self.global_step)
-        self.log_dict(logs, on_step=True, on_epoch=False, batch_size=batch["motion"].shape[0])
-        self.log(
-            "loss",
-            parts["loss"],
-            on_step=True,
-            on_epoch=False,
-            prog_bar=True,
-            logger=False,
-            batch_size=batch["motion"].shape[0],
-        )
+            device[f"train/perplexity_q{i}"] = code_perplexity(counts)
+            device[f"train/usage_q{i}"] = code_usage(counts)
+        lr = self.optimizers().param_groups[0]["lr"] if self._trainer is not None else self.optim_cfg["lr"]
+        host = {"train/active_quantizers": float(active), "train/lr": float(lr)}
+        self._scalars.record(
+            self._trainer, self.global_step, device, host
+        )  # no Lightning self.log: see scalars
+        self.log("loss", parts["loss"], prog_bar=True, logger=False, batch_size=batch["motion"].shape[0])
         return total
+
+    def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
+        if self._scalars.due(self.trainer, self.global_step):
+            self._scalars.flush(self.trainer, before=self.global_step)  # the steps whose update is done
+
+    def on_train_end(self) -> None:
+        self._scalars.flush(self.trainer)
 
     def on_before_optimizer_step(self, optimizer: Any) -> None:
         """A non-finite loss stops training before it reaches the weights: the one value read
