@@ -380,3 +380,36 @@ def test_step_scalars_reach_tensorboard_at_every_step_with_one_self_log(tmp_path
     assert [s for s, _ in scalars["train/active_quantizers"]] == list(range(7))
     assert all(v == layers for _, v in scalars["train/active_quantizers"])
     assert all(k == ["training_step.loss"] for k in keys), keys[0]
+
+
+def test_a_checkpoint_writes_the_step_scalars_before_it(tmp_path, compose):
+    """Scalars still waiting for their log interval are written when a checkpoint is saved: a run
+    that dies after it and resumes from it has every step's scalars before it."""
+    import lightning as L
+    from hydra.utils import instantiate
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from omegaconf import OmegaConf
+
+    from motion_rvq.training.logging import RunLogger
+    from motion_rvq.training.module import RVQVAEModule
+
+    class Die(L.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+            if trainer.global_step == 6:
+                raise RuntimeError("killed at step 6")
+
+    cfg = compose("train", *SMOKE, outside_run=True)
+    trainer = L.Trainer(
+        max_steps=9,
+        log_every_n_steps=100,
+        logger=RunLogger(save_dir=str(tmp_path), name="tb", version=""),
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+        callbacks=[ModelCheckpoint(dirpath=tmp_path / "ckpt", every_n_train_steps=4, save_top_k=-1), Die()],
+    )
+    module = RVQVAEModule(model=OmegaConf.to_container(cfg.model, resolve=True))
+    with pytest.raises(RuntimeError, match="killed at step 6"):
+        trainer.fit(module, datamodule=instantiate(cfg.data, _convert_="all"))
+    steps = [s for s, _ in read_tensorboard(tmp_path / "tb")["scalars"]["train/loss"]]
+    assert steps == [0, 1, 2, 3]

@@ -330,6 +330,8 @@ class RVQVAEModule(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         checkpoint["fid_validations"] = self.validations
+        if self._trainer is not None:  # a run resumed from this checkpoint has every step before it
+            self._scalars.flush(self._trainer, before=self.global_step)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.validations = int(checkpoint.get("fid_validations", 0))
