@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -197,6 +198,7 @@ class StepProgressBar(ProgressBar):
         self._progress = None
         self._task = None
         self._routed = LogsAboveBar({})
+        self._refreshed = float("-inf")
 
     def disable(self) -> None:
         self._enabled = False
@@ -245,7 +247,11 @@ class StepProgressBar(ProgressBar):
     def on_train_batch_end(
         self, trainer: Any, pl_module: Any, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
-        self._refresh(trainer)
+        # the bar redraws 4 times a second: the loss is read back (a device sync) as often, not per step
+        now = time.monotonic()
+        if now - self._refreshed >= 0.25:
+            self._refreshed = now
+            self._refresh(trainer)
 
     def on_validation_end(self, trainer: Any, pl_module: Any) -> None:
         self._refresh(trainer)  # validation comes after the batch's update: show its figure now
