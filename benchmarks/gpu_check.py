@@ -10,7 +10,7 @@ Sized to finish in under 10 minutes on one H100 with the defaults (estimated, no
    val/mpjpe_mm (metrics.json) must lie within `--tolerance` (2%) of fp32's.
 3. Throughput: a real Lightning fit of the seed model (the default model config) on batches of
    `--batch` x `--frames`-frame windows (256 x 64, as MoMask trains its tokenizer) of synthetic
-   motion, TensorBoard logging every step, in bf16-mixed and in fp32 (and, with time left, in
+   motion, TensorBoard logging every step (read back as trainer=gpu does), in bf16-mixed and in fp32 (and, with time left, in
    bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
    `--warmup` warm-up steps (data loading in `--workers` processes included).
 4. The bare step (forward with quantization dropout, loss, backward, AdamW; no Lightning loop,
@@ -29,6 +29,7 @@ synchronisation in the bare step), 2 no CUDA device.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import os
@@ -123,12 +124,34 @@ class StepTimer(L.Callback):
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if trainer.global_step not in (self.warmup, trainer.max_steps):
             return
+        if trainer.global_step == self.warmup and pl_module._compiled_step is not None:
+            compile_every_depth(trainer, pl_module, batch)
         if self.device == "cuda":
             torch.cuda.synchronize()
         if trainer.global_step == self.warmup:
             self.start = time.perf_counter()
         else:
             self.end = time.perf_counter()
+
+
+def compile_every_depth(trainer: L.Trainer, module: L.LightningModule, batch: dict) -> None:
+    """Compile the step at every quantization-dropout depth before the timing starts (a fit draws
+    new depths as it goes, each one a compile); the module's weights and buffers are put back."""
+    state = copy.deepcopy(module.state_dict())
+    motion, mask = batch["motion"].transpose(1, 2), batch["mask"]
+    for depth in range(1, module.model.num_quantizers + 1):
+        with trainer.precision_plugin.forward_context():
+            total = module._compiled_step(motion, mask, depth)[1]
+        total.backward()
+    module.zero_grad(set_to_none=True)
+    module.load_state_dict(state)
+
+
+def gpu_log_every_n_steps() -> int:
+    """trainer=gpu's log_every_n_steps (conf/trainer/gpu.yaml)."""
+    from omegaconf import OmegaConf
+
+    return int(OmegaConf.load(ROOT / "conf" / "trainer" / "gpu.yaml").log_every_n_steps)
 
 
 def throughput_run(args: argparse.Namespace, precision: str, compile_backend: str | None, work: Path) -> dict:
@@ -165,7 +188,7 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
         max_steps=args.warmup + args.bench_steps,
         logger=logger,
         callbacks=[timer],
-        log_every_n_steps=1,
+        log_every_n_steps=gpu_log_every_n_steps(),  # as trainer=gpu: every step's scalars, read back in groups
         limit_val_batches=0,
         num_sanity_val_steps=0,
         enable_checkpointing=False,

@@ -140,3 +140,32 @@ def test_no_value_is_read_back_to_the_host_in_the_step(padded):
         module.model.encode_to_tokens(motion, mask)
     with pytest.raises(AssertionError, match="host read"), NoHostReads():
         bool(total > 0)  # the guard itself works
+
+
+def test_a_compiled_module_trains_at_every_dropout_depth_padded_or_not_then_validates():
+    """model.compile=true under quantization dropout: a graph per depth (padded and unpadded
+    batches share it) and one for validation, more than dynamo's default limit of 8 graphs,
+    which under fullgraph=True would be a hard error at the ninth."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    depth = 8
+    module = RVQVAEModule(model={**TINY, "num_quantizers": depth, "compile": "eager"}, feature_dim=263)
+    module.configure_model()
+    module.train()
+    motion, mask = batch(0)
+    padded = {"motion": motion.transpose(1, 2), "mask": mask, "padded": True}
+    full = {"motion": motion.transpose(1, 2), "mask": torch.ones_like(mask), "padded": False}
+    module._forward(padded)  # eager: the codebooks' initialisation
+    assert module._step_function() is module._compiled_step
+    for k in range(1, depth + 1):
+        module.model.quantizer.draw_num_active = lambda k=k: k
+        for b in (padded, full):
+            _, _, active, total, _, used_mask = module._forward(b)
+            total.backward()
+            assert active == k and used_mask is not None
+    module.eval()
+    with torch.no_grad():
+        module._forward(full)
+    assert counters["stats"]["unique_graphs"] == depth + 1

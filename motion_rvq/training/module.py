@@ -102,6 +102,17 @@ def adamw(params: list[torch.nn.Parameter], **kwargs: Any) -> torch.optim.AdamW:
         return torch.optim.AdamW(params, **kwargs)
 
 
+def allow_recompiles(count: int) -> None:
+    """Let torch.compile keep at least `count` graphs of one function. The step has one per
+    quantization-dropout depth in training and one for validation (Q + 1), per module in the
+    process; past dynamo's default of 8, `fullgraph=True` makes the next depth a hard error
+    (FailOnRecompileLimitHit) mid-training. Only ever raised, process-wide."""
+    config = torch._dynamo.config
+    name = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"  # torch < 2.6
+    if getattr(config, name) < count:
+        setattr(config, name, count)
+
+
 class RVQVAEModule(L.LightningModule):
     """Trains an `RVQVAE` on batches of the contract: motion (B, N, D), mask (B, N), length (B,).
 
@@ -178,6 +189,7 @@ class RVQVAEModule(L.LightningModule):
         if self.compile_backend is None or self._compiled_step is not None:
             return
         world = self._trainer.world_size if self._trainer is not None else 1
+        allow_recompiles(4 * (self.model.num_quantizers + 1))
         self._compiled_step = torch.compile(
             self._model_step, backend=self.compile_backend, fullgraph=world == 1
         )
@@ -218,12 +230,14 @@ class RVQVAEModule(L.LightningModule):
 
     def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
         motion = batch["motion"].transpose(1, 2)  # (B, D, N)
+        step = self._step_function()
         if lengths is not None:
             mask = frames_mask(lengths, motion.shape[-1])
         else:  # without the host's word, the masked path: the same numbers, no device read
-            mask = batch["mask"] if batch.get(PADDED, True) else None
+            # compiled, always the masked path: one graph per dropout depth, not two
+            mask = batch["mask"] if batch.get(PADDED, True) or step is not self._model_step else None
         num_active = self.model.quantizer.draw_num_active() if self.model.training else None
-        recon, total, parts, counts, restarted, active = self._step_function()(motion, mask, num_active)
+        recon, total, parts, counts, restarted, active = step(motion, mask, num_active)
         return recon, QuantizerStats(list(counts), list(restarted)), active, total, parts, mask
 
     # ------------------------------------------------------------------ training
