@@ -2,9 +2,10 @@
 
 Both run in this one process, their timing blocks interleaved round-robin so that drift in the
 machine's speed hits both alike: a training step (forward + backward) and encoding to indices,
-on 512 and 4,096 vectors of dim 256, 6 layers of 512 codes. A 4096x256 @ 256x512 matmul gives
-the machine's GEMM rate, and with it the distance-matmul lower bound of a quantizer step:
-6 x N x 512 x 256 x 2 FLOP.
+on 512 and 4,096 vectors of dim 256, 6 layers of 512 codes. A 4096x256 @ 256x512 matmul, by
+each CPU GEMM engine torch has (torch.mm, oneDNN: motion_rvq/model/cpu_gemm.py), gives the
+machine's GEMM rate (the faster one), and with it the distance-matmul lower bound of a
+quantizer step: 6 x N x 512 x 256 x 2 FLOP.
 
     python benchmarks/bench_quantizer.py [--threads 2] [--rounds 9] [--json out.json]
 
@@ -20,7 +21,7 @@ import time
 from collections.abc import Callable
 
 import torch
-from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
+from machine import cpu_model, engine_line, gemm_cases  # benchmarks/machine.py: python benchmarks/<x>.py
 
 from motion_rvq import ResidualVectorQuantizer
 
@@ -138,8 +139,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
-    a, b = torch.randn(4096, DIM), torch.randn(DIM, CODES)
-    gemm = lambda: a @ b  # noqa: E731
+    gemm = {f"gemm_{k}": fn for k, fn in gemm_cases(4096, DIM, CODES).items()}
     results: dict[str, dict[str, float]] = {}
     for n in args.sizes:
         ours = ResidualVectorQuantizer(
@@ -154,7 +154,7 @@ def main() -> None:
             train_step(ours, x)()
             train_step(peer, x_peer)()
         row = interleaved_medians(
-            {"ours_train": train_step(ours, x), "peer_train": train_step(peer, x_peer), "gemm": gemm},
+            {"ours_train": train_step(ours, x), "peer_train": train_step(peer, x_peer), **gemm},
             args.rounds,
         )
         ours.eval()
@@ -162,20 +162,24 @@ def main() -> None:
         row |= {
             k: v
             for k, v in interleaved_medians(
-                {"ours_encode": encode(ours, x), "peer_encode": encode(peer, x_peer), "gemm": gemm},
+                {"ours_encode": encode(ours, x), "peer_encode": encode(peer, x_peer), **gemm},
                 args.rounds,
             ).items()
             if not k.startswith("gemm")
         }
-        gflops = 2 * 4096 * DIM * CODES / row["gemm@best"] / 1e9
+        rates = {k[5:]: 2 * 4096 * DIM * CODES / row[f"{k}@best"] for k in gemm}
+        gflops = max(rates.values()) / 1e9
         bound = LAYERS * n * CODES * DIM * 2 / (gflops * 1e9)
-        row |= {"gemm_gflops": gflops, "bound": bound}
+        row |= {"gemm_gflops": gflops, "bound": bound} | {
+            f"gemm_gflops_{k}": v / 1e9 for k, v in rates.items()
+        }
         results[str(n)] = row
 
     print(
         f"{cpu_model()}; torch {torch.__version__}, {args.threads} threads; medians of {args.rounds} "
         "interleaved rounds"
     )
+    print(f"GEMM 4096x256 @ 256x512 (best in the last size's rounds): {engine_line(rates)}")
     print(
         f"{'vectors':>8} {'case':>7} {'ours ms':>9} {'ResidualVQ ms':>14} {'speed-up':>9} {'of bound':>9} "
         f"{'bound ms':>9} {'GEMM GFLOP/s':>13}"

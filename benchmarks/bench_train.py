@@ -5,7 +5,8 @@ synthetic data, TensorBoard logging every step, EMA codebook updates) at batch 6
 windows, timed per part with hooks: data, forward (quantizer separately), backward,
 optimizer, logging. The bound is the step's convolution and distance-matmul FLOPs (forward and
 backward; counted from the layers' real shapes) at the GEMM rate of a 4096x256 @ 256x512
-matmul measured in the same run (the best of three bursts: before, between and after the timings).
+matmul measured in the same run (the best of three bursts: before, between and after the timings;
+and of the CPU GEMM engines torch has, torch.mm and oneDNN: motion_rvq/model/cpu_gemm.py).
 
     python benchmarks/bench_train.py [--steps 12] [--batch 64] [--threads 2] [--json out.json]
 """
@@ -21,11 +22,11 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from machine import cpu_model  # benchmarks/machine.py: run as python benchmarks/<name>.py
+from machine import cpu_model, engine_line, gemm_cases  # benchmarks/machine.py: python benchmarks/<x>.py
 from torch import nn
 
 from datamodules import MotionDataModule
-from motion_rvq.model import rowconv
+from motion_rvq.model import cpu_gemm, rowconv
 from motion_rvq.training.fit import keep_freed_memory
 from motion_rvq.training.logging import RunLogger
 from motion_rvq.training.module import RVQVAEModule
@@ -68,15 +69,18 @@ def conv_flops(model: nn.Module, batch: torch.Tensor) -> tuple[float, float]:
     return forward, backward
 
 
-def gemm_rate(repeats: int = 20) -> float:
-    a, b, c = torch.randn(4096, 256), torch.randn(256, 512), torch.empty(4096, 512)
-    torch.mm(a, b, out=c)
-    best = float("inf")
-    for _ in range(repeats):  # into one output: no page faults of a fresh 8 MB tensor in the timing
-        start = time.perf_counter()
-        torch.mm(a, b, out=c)
-        best = min(best, time.perf_counter() - start)
-    return 2 * 4096 * 256 * 512 / best
+def gemm_rates(repeats: int = 20) -> dict[str, float]:
+    """FLOP/s of a 4096x256 @ 256x512 matmul by each CPU GEMM engine, the best of `repeats`."""
+    rates = {}
+    for name, fn in gemm_cases(4096, 256, 512).items():
+        fn()
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - start)
+        rates[name] = 2 * 4096 * 256 * 512 / best
+    return rates
 
 
 class PartTimer(L.Callback):
@@ -154,8 +158,9 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
     """Seconds per bare training step (the module's `_model_step`: forward, quantizer, loss; then
     backward; no optimizer, no Lightning) of the seed model on one batch, interleaved: unpadded
     (mask None), the same batch with 2% of its frames padded (the masked path: padded frames out
-    of the BatchNorm statistics, padded latent steps in the quantizer), unpadded with torch's
-    convolution modules instead of the row layout (`rowconv.disabled`), and compiled with
+    of the BatchNorm statistics, padded latent steps in the quantizer), unpadded with the other
+    CPU GEMM engine than this process's (`cpu_gemm.using`: "blas" runs the row layout and
+    torch.mm, "onednn" torch's convolutions and oneDNN's products), and compiled with
     `compile_backend` (unpadded) when given."""
     torch.manual_seed(0)
     module = RVQVAEModule(model={**SEED_MODEL, "quantization_dropout": 0.0}, feature_dim=263)
@@ -173,15 +178,15 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
 
         return run
 
-    def torch_convolutions() -> None:
-        with rowconv.disabled():
-            step(module._model_step, None)()
+    engines = [cpu_gemm.engine()] + [e for e in cpu_gemm.ENGINES if e != cpu_gemm.engine()]
+    cases = {"unpadded": step(module._model_step, None), "padded_2pct": step(module._model_step, mask)}
+    if len(engines) > 1 and (engines[1] != "onednn" or cpu_gemm.onednn_available()):
 
-    cases = {
-        "unpadded": step(module._model_step, None),
-        "padded_2pct": step(module._model_step, mask),
-        "torch_convolutions": torch_convolutions,
-    }
+        def other_engine() -> None:
+            with cpu_gemm.using(engines[1]):
+                step(module._model_step, None)()
+
+        cases["other_engine"] = other_engine
     if compile_backend:
         module.compile_backend = compile_backend
         module.configure_model()
@@ -251,6 +256,13 @@ def logging_figures(keys: int = 21, steps: int = 300, rounds: int = 2) -> dict[s
     return {how: best[how] - best["none"] for how in ("self.log", "StepScalars")}
 
 
+def engines_text(current: str) -> str:
+    """What the bare step's other-engine case runs, given this process's engine."""
+    if current == "onednn":
+        return "blas: the row layout and torch.mm"
+    return "onednn: torch's convolutions and oneDNN's products"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=12)
@@ -307,13 +319,15 @@ def main() -> None:
         deterministic=True,
         accelerator="cpu",
     )
-    rates = [gemm_rate()]  # the machine's GEMM rate wanders: its best of three bursts, spread out
+    bursts = [gemm_rates()]  # the machine's GEMM rate wanders: its best of three bursts, spread out
     trainer.fit(module, datamodule=dm)
-    rates.append(gemm_rate())
+    bursts.append(gemm_rates())
     backend = None if args.compile_backend == "none" else args.compile_backend
     bare = bare_step_figures(args.batch, args.frames, args.rounds, backend)
-    rates.append(gemm_rate())
+    bursts.append(gemm_rates())
     logs = logging_figures()
+    per_engine = {k: max(b[k] for b in bursts) for k in bursts[0]}
+    rates = [max(b.values()) for b in bursts]
     rate = max(rates)
 
     med = {k: statistics.median(v) for k, v in timer.parts.items() if v}
@@ -325,8 +339,12 @@ def main() -> None:
         f"medians of {args.steps} steps after {args.warmup} warm-up"
     )
     print(
-        f"GEMM rate {rate / 1e9:.0f} GFLOP/s (best of {', '.join(f'{r / 1e9:.0f}' for r in rates)}); step FLOPs {step_flops / 1e9:.1f} G (conv fwd {fwd_conv / 1e9:.1f}, "
-        f"conv bwd {bwd_conv / 1e9:.1f}, distances {distance / 1e9:.2f}) -> bound {bound * 1e3:.0f} ms"
+        f"GEMM rate {rate / 1e9:.0f} GFLOP/s (best of {', '.join(f'{r / 1e9:.0f}' for r in rates)}; "
+        f"{engine_line(per_engine)})"
+    )
+    print(
+        f"step FLOPs {step_flops / 1e9:.1f} G (conv fwd {fwd_conv / 1e9:.1f}, conv bwd {bwd_conv / 1e9:.1f}, "
+        f"distances {distance / 1e9:.2f}) -> bound {bound * 1e3:.0f} ms"
     )
     for part in ("data", "forward", "quantizer", "backward", "optimizer", "logging"):
         print(f"  {part:<10} {med[part] * 1e3:8.1f} ms  {med[part] / whole:6.1%}")
@@ -337,9 +355,13 @@ def main() -> None:
     print(
         f"bare step (forward + loss + backward, batch {args.batch} x {args.frames}): unpadded "
         f"{bare['unpadded'] * 1e3:.0f} ms ({bound / bare['unpadded']:.0%} of the bound), 2% of the frames "
-        f"padded {bare['padded_2pct'] * 1e3:.0f} ms ({bare['padded_2pct'] / bare['unpadded']:.2f}x), torch's "
-        f"convolutions instead of the row layout {bare['torch_convolutions'] * 1e3:.0f} ms "
-        f"({bare['torch_convolutions'] / bare['unpadded']:.2f}x)"
+        f"padded {bare['padded_2pct'] * 1e3:.0f} ms ({bare['padded_2pct'] / bare['unpadded']:.2f}x)"
+        + (
+            f", with the other engine ({engines_text(cpu_gemm.engine())}) {bare['other_engine'] * 1e3:.0f} ms "
+            f"({bare['other_engine'] / bare['unpadded']:.2f}x)"
+            if "other_engine" in bare
+            else ""
+        )
         + (
             f", compiled ({backend}) {bare['compiled'] * 1e3:.0f} ms ({bound / bare['compiled']:.0%} of the "
             f"bound; compiling took {bare['compile_s']:.0f} s)"
@@ -358,6 +380,8 @@ def main() -> None:
             json.dumps(
                 {
                     "gemm_gflops": rate / 1e9,
+                    "gemm_gflops_per_engine": {k: v / 1e9 for k, v in per_engine.items()},
+                    "engine": cpu_gemm.engine(),
                     "step_gflops": step_flops / 1e9,
                     "bound_s": bound,
                     "parts_s": med,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import platform
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -15,3 +16,32 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def gemm_cases(rows: int = 4096, inner: int = 256, cols: int = 512) -> dict[str, Callable[[], object]]:
+    """One float32 (rows, inner) @ (inner, cols) product per CPU GEMM engine torch has here
+    (`cpu_gemm`): torch.mm (its BLAS, MKL on x86) and, where built in, oneDNN. The best of
+    them is the machine's GEMM rate, the bounds' denominator."""
+    import torch
+
+    from motion_rvq.model import cpu_gemm
+
+    a, b, c = torch.randn(rows, inner), torch.randn(cols, inner), torch.empty(rows, cols)
+    cases: dict[str, Callable[[], object]] = {"blas": lambda: torch.mm(a, b.t(), out=c)}
+    if cpu_gemm.onednn_available():
+
+        def onednn() -> object:
+            with cpu_gemm.using("onednn"):
+                return cpu_gemm.mm_nt(a, b)
+
+        cases["onednn"] = onednn
+    return cases
+
+
+def engine_line(rates: dict[str, float]) -> str:
+    """'torch.mm 239 GFLOP/s, oneDNN 467; engine in use: onednn'."""
+    from motion_rvq.model import cpu_gemm
+
+    names = {"blas": "torch.mm", "onednn": "oneDNN"}
+    parts = [f"{names[k]} {v / 1e9:.0f} GFLOP/s" for k, v in rates.items()]
+    return f"{', '.join(parts)}; engine in use: {cpu_gemm.engine()}"

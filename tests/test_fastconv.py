@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from motion_rvq import RVQVAE
-from motion_rvq.model import rowconv
+from motion_rvq.model import cpu_gemm, rowconv
 from motion_rvq.model.norm import MaskedBatchNorm1d
 
 F64 = torch.float64
@@ -112,7 +112,14 @@ def test_both_networks_whole_equal_the_torch_modules(ratio, masked, train):
         assert close(b1[k].double(), b2[k].double()), k
 
 
-def test_the_networks_take_the_row_layout_only_eager_in_float32_on_the_cpu():
+@pytest.fixture
+def blas_gemm():
+    """The row layout's precondition, on any machine: torch.mm is the faster CPU GEMM."""
+    with cpu_gemm.using("blas"):
+        yield
+
+
+def test_the_networks_take_the_row_layout_only_eager_in_float32_on_the_cpu(blas_gemm):
     torch.manual_seed(0)
     model = RVQVAE(input_dim=12, output_dim=12, latent_dim=8, hidden_dim=16)
     calls = []
@@ -134,10 +141,14 @@ def test_the_networks_take_the_row_layout_only_eager_in_float32_on_the_cpu():
     assert len(calls) == 3
     model.encoder(odd)  # the encoder alone, on a length it cannot halve twice: the modules
     assert len(calls) == 4
+    if cpu_gemm.onednn_available():
+        with cpu_gemm.using("onednn"):  # where oneDNN is the faster GEMM: its convolutions
+            model(x)
+        assert len(calls) == 5
 
 
 @pytest.mark.parametrize("masked", [False, True])
-def test_in_float32_both_networks_give_the_torch_modules_values(masked):
+def test_in_float32_both_networks_give_the_torch_modules_values(masked, blas_gemm):
     """The dispatched path at the seed's sizes, in training mode. Values only: a float32 gradient
     can differ from another float32 gradient wherever a pre-ReLU value within rounding of zero
     takes the other side (either path's error against float64 is then large); the gradients are

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from motion_rvq import distributed
 from motion_rvq.checks import check_float, check_int
+from motion_rvq.model.cpu_gemm import mm_nt
 from motion_rvq.model.masking import check_mask
 
 SUMS_METHODS = ("index_add", "one_hot")
@@ -217,7 +218,7 @@ class VectorQuantizer(nn.Module):
         argmin |x - e|^2 = argmax (x.e - |e|^2 / 2): one matmul; |x|^2 does not change the winner.
         """
         half_sq_norm = self.codebook.pow(2).sum(1).mul_(-0.5)
-        return row_argmax(torch.addmm(half_sq_norm, x, self.codebook.t()))
+        return row_argmax(mm_nt(x, self.codebook, half_sq_norm))
 
     def lookup(self, idx: Tensor) -> Tensor:
         """Codes (M, d) of indices (M,)."""
@@ -366,9 +367,9 @@ def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool
         for i, layer in enumerate(layers):
             if compiling:
                 scores = torch.addmm(half_sq_norms[i], block, layer.codebook.t())
-            else:  # a plain matmul and a pass in cache: addmm's broadcast copy of the bias costs more
+            else:
                 scores = workspace.get("scores", (stop - start, k), x)
-                torch.mm(block, layer.codebook.t(), out=scores).add_(half_sq_norms[i])
+                scores = mm_nt(block, layer.codebook, half_sq_norms[i], out=scores)
             best = row_argmax(scores)
             if padded is not None:
                 best = best.masked_fill_(padded[start:stop], k)

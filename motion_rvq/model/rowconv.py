@@ -1,10 +1,10 @@
 """The encoder's and decoder's blocks on CPU as plain matrix products over frame rows.
 
-torch's CPU convolution (oneDNN) runs these kernel-3 layers well below the machine's GEMM rate,
-and its backward further still, most of all at the short sequences after downsampling. Here a
-sequence batch is held frames-as-rows, channels last, as one (R, C) matrix: `pad` zero border
-rows, then each sequence's n real frames followed by `pad` zero rows, which are the border of
-both that sequence and the next (R = B (n + pad) + pad). Tap k of a kernel-3 convolution reads
+Where torch.mm is the CPU's fastest GEMM (`cpu_gemm`), torch's convolution (oneDNN) runs these
+kernel-3 layers well below its rate, and its backward further still, most of all at the short
+sequences after downsampling. Here a sequence batch is held frames-as-rows, channels last, as
+one (R, C) matrix: `pad` zero border rows, then each sequence's n real frames followed by `pad`
+zero rows, which are the border of both that sequence and the next (R = B (n + pad) + pad). Tap k of a kernel-3 convolution reads
 the rows shifted by k - 1, so a layer is three large GEMMs accumulating into its output (and as
 many for each gradient), with no unfolded copy:
 
@@ -34,6 +34,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 
 from motion_rvq import distributed
+from motion_rvq.model.cpu_gemm import engine as gemm_engine
 
 STRIDE1, STRIDE2, TRANSPOSED = "stride1", "stride2", "transposed"
 IN_PAD = {STRIDE1: 1, STRIDE2: 2, TRANSPOSED: 1}  # border rows each kind reads
@@ -54,7 +55,9 @@ def disabled() -> Iterator[None]:
 
 def use_row_layout(x: Tensor, weight: Tensor) -> bool:
     """Whether a network call on x runs in the row layout: eager, float32, CPU, no autocast, one
-    process (under data parallelism the BatchNorm statistics are pooled by the (B, C, N) path)."""
+    process (under data parallelism the BatchNorm statistics are pooled by the (B, C, N) path),
+    where torch.mm is the faster GEMM (`cpu_gemm.engine()`: where oneDNN is, its convolutions
+    beat the row layout)."""
     return (
         _enabled
         and x.device.type == "cpu"
@@ -63,6 +66,7 @@ def use_row_layout(x: Tensor, weight: Tensor) -> bool:
         and not _cpu_autocast()
         and not torch.compiler.is_compiling()
         and distributed.world_size() == 1
+        and gemm_engine() == "blas"
     )
 
 
