@@ -4,6 +4,8 @@ share one spawn of the two ranks (`ranks_dir`), each rank running every test's p
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -290,12 +292,14 @@ def validate(state: dict, data_dir: Path, **trainer_kwargs) -> dict[str, float]:
     """A real Lightning validation of a fresh module holding `state`, on a fresh datamodule."""
     import lightning as L
 
+    from motion_rvq.training.callbacks import EndProcessGroupAtExit
     from motion_rvq.training.module import RVQVAEModule
 
     module = RVQVAEModule(model=TINY_MODEL, feature_dim=263)
     module.load_state_dict(state)
     trainer = L.Trainer(
         accelerator="cpu",
+        callbacks=[EndProcessGroupAtExit()],
         logger=False,
         enable_progress_bar=False,
         enable_checkpointing=False,
@@ -325,3 +329,21 @@ def test_ddp_spawn_validation_metrics_equal_one_process_on_an_odd_number_of_moti
     keys = ["val/mpjpe_mm", "val/mpjpe_mm_depth1", "val/rec", "val/vel", "val/commit", "val/loss"]
     for key in [*keys, "val/perplexity_q0", "val/usage_q1"]:
         assert two[key] == pytest.approx(one[key], rel=1e-4), key
+
+
+def test_a_rank_destroys_its_process_group_when_it_exits(tmp_path):
+    """`EndProcessGroupAtExit` (every training run has it): without it about one ddp_spawn fit in
+    five had a rank abort at exit (SIGABRT, torch 2.13, gloo) after training completed, as
+    tests/test_resident.py's two-rank fits did. Checked in a process of its own: at its exit the
+    group is gone."""
+    script = f"""
+import atexit, torch.distributed as dist
+from motion_rvq.training.callbacks import EndProcessGroupAtExit
+atexit.register(lambda: print("initialised at exit:", dist.is_initialized(), flush=True))  # runs last
+dist.init_process_group("gloo", init_method="file://{tmp_path / "store"}", rank=0, world_size=1)
+EndProcessGroupAtExit().teardown(None, None, "fit")
+print("trained", flush=True)
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["trained", "initialised", "at", "exit:", "False"]

@@ -23,6 +23,7 @@ from datamodules.dataset import crop_start, crop_starts
 from datamodules.resident import ResidentFeatures
 from motion_rvq.config.checks import check_data
 from motion_rvq.config.schema import ConfigError
+from motion_rvq.training.callbacks import EndProcessGroupAtExit
 
 
 @pytest.fixture
@@ -218,7 +219,7 @@ def test_a_real_training_on_resident_data_ends_bitwise_where_the_loaders_does(tm
 def _ddp_names(data_dir: Path, out_dir: Path, resident: bool) -> list[list[list[str]]]:
     """The names of each rank's batches in a real 2-process fit (ddp_spawn, gloo)."""
     out_dir.mkdir()
-    trainer = _trainer(4, devices=2, strategy="ddp_spawn")
+    trainer = _trainer(4, devices=2, strategy="ddp_spawn", callbacks=[EndProcessGroupAtExit()])
     trainer.fit(_NameRecorder(str(out_dir)), datamodule=make_dm(data_dir, seed=5, resident=resident))
     records = [json.loads((out_dir / f"rank{r}.json").read_text()) for r in range(2)]
     assert {r["loader"] for r in records} == {"ResidentBatches" if resident else "ResumableDataLoader"}

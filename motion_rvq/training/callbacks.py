@@ -1,7 +1,9 @@
-"""Callbacks of a training run: metrics.json, the final validation, exact resume of the RNG states."""
+"""Callbacks of a training run: metrics.json, the final validation, exact resume of the RNG
+states, the process group ended before a spawned rank exits."""
 
 from __future__ import annotations
 
+import atexit
 import math
 import random
 from pathlib import Path
@@ -142,3 +144,26 @@ class ExactResume(L.Callback):
         if self._pending is not None:
             set_rng_states(self._pending)
             self._pending = None
+
+
+class EndProcessGroupAtExit(L.Callback):
+    """Destroys the process group when a rank's process exits (registered at the end of fit).
+
+    A rank that Lightning's spawn launcher started (`trainer=ddp_cpu`: ddp_spawn on gloo) leaves
+    the group to the interpreter's shutdown, where with torch 2.13 the process aborts about one
+    time in five ("terminate called without an active exception", SIGABRT) and the launcher
+    fails a run that completed. At exit the rank has sent Lightning its results; elsewhere
+    (one process, or a group already destroyed by `motion_rvq.runs.ddp`) it does nothing."""
+
+    _registered = False
+
+    def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            if not EndProcessGroupAtExit._registered:
+                atexit.register(_destroy_process_group)
+                EndProcessGroupAtExit._registered = True
+
+
+def _destroy_process_group() -> None:
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()

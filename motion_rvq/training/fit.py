@@ -30,7 +30,13 @@ from motion_rvq.runs.ddp import (
     process_group_timeout,
     with_timeout,
 )
-from motion_rvq.training.callbacks import ExactResume, MetricsJson, ValidateAtEnd, write_metrics
+from motion_rvq.training.callbacks import (
+    EndProcessGroupAtExit,
+    ExactResume,
+    MetricsJson,
+    ValidateAtEnd,
+    write_metrics,
+)
 from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
     AtomicCheckpointIO,
@@ -155,6 +161,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             last_cb,
             ValidateAtEnd(),
             ValidationMedia(),
+            EndProcessGroupAtExit(),
             *(instantiate(extra) for extra in cfg.callbacks.get("extra") or []),
         ]
         bar = make_progress_bar(cfg.callbacks.progress_bar)
