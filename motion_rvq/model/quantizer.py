@@ -255,7 +255,9 @@ class VectorQuantizer(nn.Module):
         """EMA step from this (global) batch's code counts (K,) and sums (K, d)."""
         ema_inplace(self.cluster_size, counts.to(self.cluster_size.dtype), self.decay)
         ema_inplace(self.embed_sum, sums, self.decay)
-        self.codebook.copy_(self.embed_sum / laplace_smoothing(self.cluster_size, self.eps).unsqueeze(1))
+        torch.div(
+            self.embed_sum, laplace_smoothing(self.cluster_size, self.eps).unsqueeze(1), out=self.codebook
+        )
 
     @torch.no_grad()
     def restart_dead_codes(self, fresh: Tensor, any_vectors: Tensor) -> Tensor:
@@ -264,8 +266,8 @@ class VectorQuantizer(nn.Module):
         a bool tensor). Decided on the device; returns how many codes restarted."""
         dead = (self.cluster_size < self.dead_code_threshold) & any_vectors
         keep = ~dead.unsqueeze(1)
-        self.codebook.copy_(torch.where(keep, self.codebook, fresh))
-        self.embed_sum.copy_(torch.where(keep, self.embed_sum, fresh * self.dead_code_threshold))
+        torch.where(keep, self.codebook, fresh, out=self.codebook)  # in place: no new (K, d) tensor
+        torch.where(keep, self.embed_sum, fresh * self.dead_code_threshold, out=self.embed_sum)
         self.cluster_size.masked_fill_(dead, self.dead_code_threshold)
         return dead.sum()
 
@@ -354,7 +356,7 @@ def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool
     r = workspace.get("residual", (m, d), x)
     r.copy_(x)
     residual_sum = torch.empty_like(x) if need_grad else None
-    sums = [x.new_zeros((k + 1, d)) for _ in layers] if need_sums else None
+    sums = list(workspace.get("sums", (len(layers), k + 1, d), x).zero_()) if need_sums else None
     indices = [torch.empty(m, dtype=torch.long, device=x.device) for _ in layers]
     half_sq_norms = [layer.codebook.pow(2).sum(1).mul_(-0.5) for layer in layers]
     commits = [x.new_zeros(()) for _ in layers]
