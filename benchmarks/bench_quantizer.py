@@ -167,7 +167,7 @@ def main() -> None:
             ).items()
             if not k.startswith("gemm")
         }
-        rates = {k[5:]: 2 * 4096 * DIM * CODES / row[f"{k}@best"] for k in gemm}
+        rates = {k.removeprefix("gemm_"): 2 * 4096 * DIM * CODES / row[f"{k}@best"] for k in gemm}
         gflops = max(rates.values()) / 1e9
         bound = LAYERS * n * CODES * DIM * 2 / (gflops * 1e9)
         row |= {"gemm_gflops": gflops, "bound": bound} | {

@@ -178,12 +178,12 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
 
         return run
 
-    engines = [cpu_gemm.engine()] + [e for e in cpu_gemm.ENGINES if e != cpu_gemm.engine()]
+    other = other_engine_name()
     cases = {"unpadded": step(module._model_step, None), "padded_2pct": step(module._model_step, mask)}
-    if len(engines) > 1 and (engines[1] != "onednn" or cpu_gemm.onednn_available()):
+    if other == "blas" or cpu_gemm.onednn_available():
 
         def other_engine() -> None:
-            with cpu_gemm.using(engines[1]):
+            with cpu_gemm.using(other):
                 step(module._model_step, None)()
 
         cases["other_engine"] = other_engine
@@ -256,9 +256,14 @@ def logging_figures(keys: int = 21, steps: int = 300, rounds: int = 2) -> dict[s
     return {how: best[how] - best["none"] for how in ("self.log", "StepScalars")}
 
 
-def engines_text(current: str) -> str:
-    """What the bare step's other-engine case runs, given this process's engine."""
-    if current == "onednn":
+def other_engine_name() -> str:
+    """The CPU GEMM engine this process does not use."""
+    return "blas" if cpu_gemm.engine() == "onednn" else "onednn"
+
+
+def engines_text(engine: str) -> str:
+    """What a bare step runs with `engine`."""
+    if engine == "blas":
         return "blas: the row layout and torch.mm"
     return "onednn: torch's convolutions and oneDNN's products"
 
@@ -357,7 +362,7 @@ def main() -> None:
         f"{bare['unpadded'] * 1e3:.0f} ms ({bound / bare['unpadded']:.0%} of the bound), 2% of the frames "
         f"padded {bare['padded_2pct'] * 1e3:.0f} ms ({bare['padded_2pct'] / bare['unpadded']:.2f}x)"
         + (
-            f", with the other engine ({engines_text(cpu_gemm.engine())}) {bare['other_engine'] * 1e3:.0f} ms "
+            f", with the other engine ({engines_text(other_engine_name())}) {bare['other_engine'] * 1e3:.0f} ms "
             f"({bare['other_engine'] / bare['unpadded']:.2f}x)"
             if "other_engine" in bare
             else ""

@@ -10,8 +10,8 @@ Sized to finish in under 10 minutes on one H100 with the defaults (estimated, no
    val/mpjpe_mm (metrics.json) must lie within `--tolerance` (2%) of fp32's.
 3. Throughput: a real Lightning fit of the seed model (the default model config) on batches of
    `--batch` x `--frames`-frame windows (256 x 64, as MoMask trains its tokenizer) of synthetic
-   motion, TensorBoard logging every step (read back as trainer=gpu does), in bf16-mixed and in fp32 (and, with time left, in
-   bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
+   motion, TensorBoard logging every step (read back as trainer=gpu does), in bf16-mixed and in
+   fp32 (and, with time left, in bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
    `--warmup` warm-up steps (data loading in `--workers` processes included).
 4. The bare step (forward with quantization dropout, loss, backward, AdamW; no Lightning loop,
    whose logging reads values back) on a device-resident padded batch, eager and compiled

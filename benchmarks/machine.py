@@ -27,15 +27,16 @@ def gemm_cases(rows: int = 4096, inner: int = 256, cols: int = 512) -> dict[str,
     from motion_rvq.model import cpu_gemm
 
     a, b, c = torch.randn(rows, inner), torch.randn(cols, inner), torch.empty(rows, cols)
-    cases: dict[str, Callable[[], object]] = {"blas": lambda: torch.mm(a, b.t(), out=c)}
-    if cpu_gemm.onednn_available():
 
-        def onednn() -> object:
-            with cpu_gemm.using("onednn"):
-                return cpu_gemm.mm_nt(a, b)
+    def product(engine: str) -> Callable[[], object]:
+        def run() -> object:
+            with cpu_gemm.using(engine):
+                return cpu_gemm.mm_nt(a, b, out=c)  # into one output on the torch.mm path
 
-        cases["onednn"] = onednn
-    return cases
+        return run
+
+    engines = [e for e in cpu_gemm.ENGINES if e == "blas" or cpu_gemm.onednn_available()]
+    return {engine: product(engine) for engine in engines}
 
 
 def engine_line(rates: dict[str, float]) -> str:

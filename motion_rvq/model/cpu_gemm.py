@@ -56,15 +56,20 @@ def _capability() -> str:
         return ""
 
 
+def _require(name: str, source: str) -> str:
+    """`name` as an engine, after checking this torch build has it (`source` names the setting)."""
+    if name == "onednn" and not onednn_available():
+        raise RuntimeError(f"{source}=onednn: this torch build has no oneDNN linear op")
+    return name
+
+
 @functools.cache
 def _configured() -> str:
     choice = os.environ.get(ENV, "auto").strip().lower() or "auto"
     if choice not in ("auto", *ENGINES):
         raise ValueError(f"{ENV}={os.environ[ENV]!r}: expected auto, blas or onednn")
-    if choice == "onednn" and not onednn_available():
-        raise RuntimeError(f"{ENV}=onednn: this torch build has no oneDNN linear op")
     if choice != "auto":
-        return choice
+        return _require(choice, ENV)
     fast = onednn_available() and prefers_onednn(
         cpu_vendor(), _capability(), torch.backends.mkl.is_available()
     )
@@ -82,9 +87,7 @@ def using(name: str) -> Iterator[None]:
     global _forced
     if name not in ENGINES:
         raise ValueError(f"CPU GEMM engine {name!r}: expected one of {', '.join(ENGINES)}")
-    if name == "onednn" and not onednn_available():
-        raise RuntimeError("this torch build has no oneDNN linear op")
-    before, _forced = _forced, name
+    before, _forced = _forced, _require(name, "cpu_gemm.using")
     try:
         yield
     finally:

@@ -367,11 +367,8 @@ def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool
         stop = min(start + rows, m)
         block = r[start:stop]
         for i, layer in enumerate(layers):
-            if compiling:
-                scores = torch.addmm(half_sq_norms[i], block, layer.codebook.t())
-            else:
-                scores = workspace.get("scores", (stop - start, k), x)
-                scores = mm_nt(block, layer.codebook, half_sq_norms[i], out=scores)
+            scores = workspace.get("scores", (stop - start, k), x) if not compiling else None
+            scores = mm_nt(block, layer.codebook, half_sq_norms[i], out=scores)
             best = row_argmax(scores)
             if padded is not None:
                 best = best.masked_fill_(padded[start:stop], k)

@@ -4,9 +4,9 @@ Where torch.mm is the CPU's fastest GEMM (`cpu_gemm`), torch's convolution (oneD
 kernel-3 layers well below its rate, and its backward further still, most of all at the short
 sequences after downsampling. Here a sequence batch is held frames-as-rows, channels last, as
 one (R, C) matrix: `pad` zero border rows, then each sequence's n real frames followed by `pad`
-zero rows, which are the border of both that sequence and the next (R = B (n + pad) + pad). Tap k of a kernel-3 convolution reads
-the rows shifted by k - 1, so a layer is three large GEMMs accumulating into its output (and as
-many for each gradient), with no unfolded copy:
+zero rows, which are the border of both that sequence and the next (R = B (n + pad) + pad).
+Tap k of a kernel-3 convolution reads the rows shifted by k - 1, so a layer is three large GEMMs
+accumulating into its output (and as many for each gradient), with no unfolded copy:
 
 - stride 1 (input pad >= 1, output the same layout): out[r] = sum_k x[r + k - 1] W_k;
 - stride 2 (input pad 2, output pad 1): out[r] = sum_k x[2 r + k - 1] W_k, rows at a stride of 2;

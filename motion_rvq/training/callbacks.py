@@ -155,13 +155,10 @@ class EndProcessGroupAtExit(L.Callback):
     fails a run that completed. At exit the rank has sent Lightning its results; elsewhere
     (one process, or a group already destroyed by `motion_rvq.runs.ddp`) it does nothing."""
 
-    _registered = False
-
     def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if torch.distributed.is_available() and torch.distributed.is_initialized():
-            if not EndProcessGroupAtExit._registered:
-                atexit.register(_destroy_process_group)
-                EndProcessGroupAtExit._registered = True
+            atexit.unregister(_destroy_process_group)  # once per process, however many fits
+            atexit.register(_destroy_process_group)
 
 
 def _destroy_process_group() -> None:

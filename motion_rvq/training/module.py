@@ -250,9 +250,8 @@ class RVQVAEModule(L.LightningModule):
             device[f"train/usage_q{i}"] = code_usage(counts)
         lr = self.optimizers().param_groups[0]["lr"] if self._trainer is not None else self.optim_cfg["lr"]
         host = {"train/active_quantizers": float(active), "train/lr": float(lr)}
-        self._scalars.record(
-            self._trainer, self.global_step, device, host
-        )  # no Lightning self.log: see scalars
+        # no Lightning self.log per key (see training/scalars.py): one stacked record per step
+        self._scalars.record(self._trainer, self.global_step, device, host)
         self.log("loss", parts["loss"], prog_bar=True, logger=False, batch_size=batch["motion"].shape[0])
         return total
 
