@@ -191,3 +191,21 @@ def test_blocked_scores_give_the_same_codes_as_one_block():
     assert all(torch.equal(a, b) for a, b in zip(whole[1], blocked[1], strict=True))
     torch.testing.assert_close(blocked[0], whole[0], rtol=0, atol=0)
     torch.testing.assert_close(blocked[2], whole[2], rtol=1e-6, atol=1e-7)
+
+
+def test_a_restart_replaces_exactly_the_dead_rows_and_keeps_the_others_bit_for_bit():
+    torch.manual_seed(0)
+    vq = VectorQuantizer(dim=16, num_embeddings=64, dead_code_threshold=2.5)
+    vq.cluster_size.copy_(torch.rand(64) * 5)
+    codebook, embed_sum, size = vq.codebook.clone(), vq.embed_sum.clone(), vq.cluster_size.clone()
+    fresh = torch.randn(64, 16) * 100
+    restarted = vq.restart_dead_codes(fresh, torch.tensor(True))
+    dead = size < 2.5
+    assert 0 < int(restarted) == int(dead.sum()) < 64
+    assert torch.equal(vq.codebook, torch.where(dead[:, None], fresh, codebook))
+    assert torch.equal(vq.embed_sum, torch.where(dead[:, None], fresh * 2.5, embed_sum))
+    assert torch.equal(vq.cluster_size, torch.where(dead, torch.tensor(2.5), size))
+    vq.cluster_size.zero_()  # every code dead, but a batch with no real step restarts none
+    before = vq.codebook.clone()
+    assert int(vq.restart_dead_codes(fresh * 2, torch.tensor(False))) == 0
+    assert torch.equal(vq.codebook, before)

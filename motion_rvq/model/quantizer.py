@@ -265,10 +265,13 @@ class VectorQuantizer(nn.Module):
         from the batch's real vectors; nothing restarts when the batch had none (`any_vectors`,
         a bool tensor). Decided on the device; returns how many codes restarted."""
         dead = (self.cluster_size < self.dead_code_threshold) & any_vectors
-        keep = ~dead.unsqueeze(1)
-        torch.where(keep, self.codebook, fresh, out=self.codebook)  # in place: no new (K, d) tensor
-        torch.where(keep, self.embed_sum, fresh * self.dead_code_threshold, out=self.embed_sum)
-        self.cluster_size.masked_fill_(dead, self.dead_code_threshold)
+        # a lerp by exactly 0 (keep) or 1 (restart) gives one end exactly: a torch.where on finite
+        # rows, in place and vectorised (a row-broadcast where is neither, and 2x slower on CPU)
+        weight = dead.unsqueeze(1).to(self.codebook.dtype)
+        threshold = self.dead_code_threshold
+        self.codebook.lerp_(fresh, weight)
+        self.embed_sum.lerp_(fresh if threshold == 1.0 else fresh * threshold, weight)
+        self.cluster_size.masked_fill_(dead, threshold)
         return dead.sum()
 
     def num_dead_codes(self) -> Tensor:
