@@ -58,7 +58,7 @@ def conv_flops(model: nn.Module, batch: torch.Tensor) -> tuple[float, float]:
         for n, m in model.named_modules()
         if isinstance(m, (nn.Conv1d, nn.ConvTranspose1d))
     ]
-    with torch.no_grad(), rowconv.disabled():  # the row layout calls no convolution module
+    with torch.no_grad(), rowconv.disabled():  # the fast CPU paths call no convolution module
         model.eval()
         model(batch)
         model.train()
@@ -160,8 +160,9 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
     (mask None), the same batch with 2% of its frames padded (the masked path: padded frames out
     of the BatchNorm statistics, padded latent steps in the quantizer), unpadded with the other
     CPU GEMM engine than this process's (`cpu_gemm.using`: "blas" runs the row layout and
-    torch.mm, "onednn" torch's convolutions and oneDNN's products), and compiled with
-    `compile_backend` (unpadded) when given."""
+    torch.mm, "onednn" channels-last oneDNN convolutions and oneDNN's products), unpadded with
+    the networks as the torch modules they are on (B, C, N) tensors (`rowconv.disabled`), and
+    compiled with `compile_backend` (unpadded) when given."""
     torch.manual_seed(0)
     module = RVQVAEModule(model={**SEED_MODEL, "quantization_dropout": 0.0}, feature_dim=263)
     module.train()
@@ -187,6 +188,12 @@ def bare_step_figures(batch: int, frames: int, rounds: int, compile_backend: str
                 step(module._model_step, None)()
 
         cases["other_engine"] = other_engine
+
+    def torch_modules() -> None:
+        with rowconv.disabled():
+            step(module._model_step, None)()
+
+    cases["torch_modules"] = torch_modules
     if compile_backend:
         module.compile_backend = compile_backend
         module.configure_model()
@@ -265,7 +272,7 @@ def engines_text(engine: str) -> str:
     """What a bare step runs with `engine`."""
     if engine == "blas":
         return "blas: the row layout and torch.mm"
-    return "onednn: torch's convolutions and oneDNN's products"
+    return "onednn: channels-last oneDNN convolutions and oneDNN's products"
 
 
 def main() -> None:
@@ -366,6 +373,10 @@ def main() -> None:
             f"({bare['other_engine'] / bare['unpadded']:.2f}x)"
             if "other_engine" in bare
             else ""
+        )
+        + (
+            f", the networks as torch's (B, C, N) modules {bare['torch_modules'] * 1e3:.0f} ms "
+            f"({bare['torch_modules'] / bare['unpadded']:.2f}x)"
         )
         + (
             f", compiled ({backend}) {bare['compiled'] * 1e3:.0f} ms ({bound / bare['compiled']:.0%} of the "

@@ -120,16 +120,19 @@ def bn_steps() -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
     return steps
 
 
-def bn_train(bn, part: slice = slice(None)) -> list[dict[str, torch.Tensor]]:
+def bn_train(bn, part: slice = slice(None), channels_last: bool = False) -> list[dict[str, torch.Tensor]]:
     """Training forwards / backwards of `bn` on rows `part` of each step's batch, with the loss
-    sum(y * w) (a sum, so the ranks' losses add up to the one process's loss)."""
+    sum(y * w) (a sum, so the ranks' losses add up to the one process's loss). `channels_last`:
+    the input as the networks' channels-last (B, C, 1, N) activations, the results as (B, C, N)."""
     bn.train()
     out = []
     for x, mask, w in bn_steps():
         x = x[part].clone().requires_grad_()
         mask = mask[part]
         bn.zero_grad()
-        y = bn(x, None if bool(mask.all()) else mask)
+        x_in = x.unsqueeze(2).contiguous(memory_format=torch.channels_last) if channels_last else x
+        y = bn(x_in, None if bool(mask.all()) else mask)
+        y = y.squeeze(2) if channels_last else y
         (y * w[part]).sum().backward()
         out.append(
             {
@@ -155,10 +158,14 @@ def make_bn():
 def _bn_rank(rank: int, world: int, out_dir: Path) -> None:
     bn = make_bn()
     part = slice(0, BN_SPLIT) if rank == 0 else slice(BN_SPLIT, None)
+    steps_cl = bn_train(make_bn(), part, channels_last=True)
     steps = bn_train(bn, part)
     bn.eval()
     eval_y = bn(bn_steps()[0][0][part], bn_steps()[0][1][part])
-    torch.save({"steps": steps, "state": bn.state_dict(), "eval_y": eval_y}, out_dir / f"bn{rank}.pt")
+    torch.save(
+        {"steps": steps, "steps_cl": steps_cl, "state": bn.state_dict(), "eval_y": eval_y},
+        out_dir / f"bn{rank}.pt",
+    )
 
 
 @pytest.mark.slow
@@ -171,15 +178,15 @@ def test_distributed_masked_batchnorm_equals_one_process_on_the_whole_batch(rank
     parts = [slice(0, BN_SPLIT), slice(BN_SPLIT, None)]
     close = dict(rtol=0, atol=1e-5)
     for s, want in enumerate(steps):
-        for r, part in enumerate(parts):
-            got = ranks[r]["steps"][s]
-            torch.testing.assert_close(got["y"], want["y"][part], **close, msg=f"step {s} rank {r}: output")
-            torch.testing.assert_close(
-                got["x_grad"], want["x_grad"][part], **close, msg=f"step {s} rank {r}: dx"
-            )
-        for key in ("weight_grad", "bias_grad"):  # each rank's share; data parallelism adds them up
-            total = ranks[0]["steps"][s][key] + ranks[1]["steps"][s][key]
-            torch.testing.assert_close(total, want[key], **close, msg=f"step {s}: {key}")
+        for kind in ("steps", "steps_cl"):  # (B, C, N) activations, and channels-last ones
+            for r, part in enumerate(parts):
+                got = ranks[r][kind][s]
+                where = f"{kind} {s} rank {r}"
+                torch.testing.assert_close(got["y"], want["y"][part], **close, msg=f"{where}: output")
+                torch.testing.assert_close(got["x_grad"], want["x_grad"][part], **close, msg=f"{where}: dx")
+            for key in ("weight_grad", "bias_grad"):  # each rank's share; data parallelism adds them up
+                total = ranks[0][kind][s][key] + ranks[1][kind][s][key]
+                torch.testing.assert_close(total, want[key], **close, msg=f"{kind} {s}: {key}")
     for key, value in single.state_dict().items():
         for r in ranks:
             torch.testing.assert_close(r["state"][key], value, **close, msg=key)

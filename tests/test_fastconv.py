@@ -1,5 +1,6 @@
-"""The row layout (motion_rvq/model/rowconv.py): every block kind, and both networks whole, give
-the torch modules' values and gradients, and the networks take it exactly where they should."""
+"""The CPU layouts (motion_rvq/model/rowconv.py): every block kind of the row layout, and both
+networks whole in the row layout and channels-last, give the torch modules' values and gradients,
+and the networks take each exactly where they should."""
 
 from __future__ import annotations
 
@@ -76,7 +77,8 @@ def test_each_block_kind_gives_the_torch_modules_values_and_gradients(kind, out_
 @pytest.mark.parametrize("ratio", [1, 2, 4, 8])
 @pytest.mark.parametrize("masked", [False, True])
 @pytest.mark.parametrize("train", [True, False])
-def test_both_networks_whole_equal_the_torch_modules(ratio, masked, train):
+@pytest.mark.parametrize("path", ["rows", "channels_last"])
+def test_both_networks_whole_equal_the_torch_modules(ratio, masked, train, path):
     torch.manual_seed(ratio)
     model = RVQVAE(input_dim=12, output_dim=12, latent_dim=8, hidden_dim=16, downsampling_ratio=ratio).to(F64)
     model.train(train)
@@ -87,12 +89,12 @@ def test_both_networks_whole_equal_the_torch_modules(ratio, masked, train):
         mask[0, 17:] = False
         x = x * mask[:, None]
     results = []
-    for rows in (True, False):
+    for fast in (True, False):
         m = copy.deepcopy(model)
         xx = x.clone().requires_grad_(True)
-        if rows:  # called directly: the dispatch takes float32 only
-            z, zmask = m.encoder._forward_rows(xx, mask)
-            y = m.decoder._forward_rows(z, zmask)
+        if fast:  # called directly: the dispatch takes float32 only
+            z, zmask = getattr(m.encoder, f"_forward_{path}")(xx, mask)
+            y = getattr(m.decoder, f"_forward_{path}")(z, zmask)
         else:
             with rowconv.disabled():
                 z, zmask = m.encoder(xx, mask)
@@ -142,13 +144,28 @@ def test_the_networks_take_the_row_layout_only_eager_in_float32_on_the_cpu(blas_
     model.encoder(odd)  # the encoder alone, on a length it cannot halve twice: the modules
     assert len(calls) == 4
     if cpu_gemm.onednn_available():
-        with cpu_gemm.using("onednn"):  # where oneDNN is the faster GEMM: its convolutions
+        with cpu_gemm.using("onednn"):  # where oneDNN is the faster GEMM: the channels-last path
             model(x)
-        assert len(calls) == 5
+            assert len(calls) == 4
+            model.encoder.double()(x.double())  # oneDNN has no float64: the modules
+            assert len(calls) == 5
+            model.encoder.float()
+            with rowconv.disabled():
+                model(x)
+            assert len(calls) == 6
+
+
+@pytest.fixture(params=["blas", "onednn"])
+def either_engine(request):
+    """Each CPU GEMM engine in turn, and so each fast path: the row layout, channels-last."""
+    if request.param == "onednn" and not cpu_gemm.onednn_available():
+        pytest.skip("this torch has no oneDNN")
+    with cpu_gemm.using(request.param):
+        yield request.param
 
 
 @pytest.mark.parametrize("masked", [False, True])
-def test_in_float32_both_networks_give_the_torch_modules_values(masked, blas_gemm):
+def test_in_float32_both_networks_give_the_torch_modules_values(masked, either_engine):
     """The dispatched path at the seed's sizes, in training mode. Values only: a float32 gradient
     can differ from another float32 gradient wherever a pre-ReLU value within rounding of zero
     takes the other side (either path's error against float64 is then large); the gradients are

@@ -1,5 +1,6 @@
 """The RVQ-VAE through its public API: shapes, gradients, codebook behaviour, padding, tokens."""
 
+import copy
 import itertools
 from collections.abc import Callable
 
@@ -370,3 +371,33 @@ def test_freed_activation_memory_is_kept_for_the_next_step_on_linux():
         torch.ones(2 << 20)  # 8 MB, freed at once
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
     assert faults < 20 * 2048 // 10, faults  # without it: every page of every allocation, 40,960
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("train", [True, False])
+def test_masked_batch_norm_on_channels_last_activations_equals_it_on_b_c_n_ones(masked, train):
+    from motion_rvq.model.norm import MaskedBatchNorm1d
+
+    torch.manual_seed(0)
+    bn = MaskedBatchNorm1d(16).double()
+    bn.weight.data.uniform_(0.5, 1.5)
+    bn.bias.data.normal_()
+    bn.running_var.uniform_(0.5, 2.0)
+    bn.train(train)
+    x = torch.randn(5, 16, 12, dtype=torch.float64)
+    mask = None
+    if masked:
+        mask = torch.ones(5, 12, dtype=torch.bool)
+        mask[1, 7:] = False
+    grad = torch.randn(5, 16, 12, dtype=torch.float64)
+    results = []
+    for channels_last in (False, True):
+        b = copy.deepcopy(bn)
+        xx = x.clone().requires_grad_(True)
+        inp = xx.unsqueeze(2).contiguous(memory_format=torch.channels_last) if channels_last else xx
+        y = b(inp, mask)
+        y = y.squeeze(2) if channels_last else y
+        y.backward(grad)
+        results.append((y.detach(), xx.grad, b.weight.grad, b.bias.grad, b.running_mean, b.running_var))
+    for got, want in zip(*results, strict=True):
+        torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)

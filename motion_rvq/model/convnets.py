@@ -3,16 +3,20 @@
 Each block is Conv1d(kernel 3) -> ReLU -> BatchNorm, the BatchNorm counting real frames only
 and zeroing padded ones, so padding never reaches a real frame through the next kernel.
 
-Eager float32 on the CPU, both networks run in the frames-as-rows layout of
-`motion_rvq.model.rowconv` (the same parameters and results, as GEMMs); elsewhere, compiled or
-under autocast, the blocks run as the torch modules they are.
+On the CPU both networks hold their activations frames as rows (the same parameters, and the
+same results up to float32 rounding): where torch.mm is the fastest GEMM, eager float32, in the
+row layout of `motion_rvq.model.rowconv` (the layers as GEMMs); where oneDNN is, as channels-last
+(B, C, 1, N) tensors through oneDNN's 2-D convolutions (`rowconv.use_channels_last`). Elsewhere
+the blocks run as the torch modules they are.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
+from motion_rvq import distributed
 from motion_rvq.checks import check_int, check_power_of_two
 from motion_rvq.model.masking import as_channel_mask, downsample_mask, upsample_mask
 from motion_rvq.model.norm import MaskedBatchNorm1d
@@ -21,11 +25,34 @@ from motion_rvq.model.rowconv import (
     STRIDE1,
     STRIDE2,
     TRANSPOSED,
+    Layout,
     relu_norm_rows,
     row_conv,
     to_rows,
+    use_channels_last,
     use_row_layout,
 )
+
+
+def to_channels_last(x: Tensor) -> Tensor:
+    """(B, C, N) -> (B, C, 1, N) in channels-last memory (a view when x is (B, N, C) in memory)."""
+    x4 = x.unsqueeze(2)
+    return (
+        x4
+        if x4.is_contiguous(memory_format=torch.channels_last)
+        else x4.contiguous(memory_format=torch.channels_last)
+    )
+
+
+def conv_channels_last(conv: nn.Module, x4: Tensor) -> Tensor:
+    """A kernel-3 `nn.Conv1d` / `nn.ConvTranspose1d` applied to channels-last x4 (B, C, 1, N) as the
+    2-D convolution it is, with its own parameters; channels-last output."""
+    weight = conv.weight.unsqueeze(2)
+    if isinstance(conv, nn.ConvTranspose1d):
+        return F.conv_transpose2d(
+            x4, weight, conv.bias, (1, conv.stride[0]), (0, conv.padding[0]), (0, conv.output_padding[0])
+        )
+    return F.conv2d(x4, weight, conv.bias, (1, conv.stride[0]), (0, conv.padding[0]))
 
 
 class ConvBlock(nn.Module):
@@ -44,8 +71,17 @@ class ConvBlock(nn.Module):
         self.norm = MaskedBatchNorm1d(out_channels)
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        """mask: (B, N_out) bool for the block's output resolution, or None."""
-        return self.norm(torch.relu(self.conv(x)), mask)
+        """mask: (B, N_out) bool for the block's output resolution, or None. x may also be
+        channels-last (B, C_in, 1, N) (`to_channels_last`), and so is then the output."""
+        if x.dim() != 4:
+            return self.norm(torch.relu(self.conv(x)), mask)
+        h = conv_channels_last(self.conv, x)
+        if mask is None or distributed.world_size() > 1:
+            return self.norm(torch.relu(h), mask)  # unmasked: torch's channels-last batch norm
+        b, c, _, n = h.shape  # eager and masked: the row layout's fused ReLU + BatchNorm, on frame rows
+        rows, _ = relu_norm_rows(h.permute(0, 2, 3, 1).reshape(b * n, c), Layout(b, 0, n),
+                                 _row_mask(mask, h.dtype), self.norm, 0)  # fmt: skip
+        return rows.view(b, 1, n, c).permute(0, 3, 1, 2)
 
 
 def _num_blocks(num_layers: int, strided: int) -> int:
@@ -89,11 +125,21 @@ class MotionEncoder(nn.Module):
         """
         if x.shape[-1] % self.downsampling_ratio == 0 and use_row_layout(x, self.blocks[0].conv.weight):
             return self._forward_rows(x, mask)
+        if use_channels_last(x, self.blocks[0].conv.weight):
+            return self._forward_channels_last(x, mask)
         for block in self.blocks:
             if mask is not None and block.conv.stride[0] == 2:
                 mask = downsample_mask(mask)
             x = block(x, mask)
         return x, mask
+
+    def _forward_channels_last(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        h = to_channels_last(x)
+        for block in self.blocks:
+            if mask is not None and block.conv.stride[0] == 2:
+                mask = downsample_mask(mask)
+            h = block(h, mask)
+        return h.squeeze(2), mask  # (B, C, n), in memory (B, n, C)
 
     def _forward_rows(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
         kinds = [STRIDE2 if block.conv.stride[0] == 2 else STRIDE1 for block in self.blocks]
@@ -141,11 +187,22 @@ class MotionDecoder(nn.Module):
         """q: (B, latent_dim, n), zero at padded steps; mask: (B, n) bool or None."""
         if use_row_layout(q, self.out.weight):
             return self._forward_rows(q, mask)
+        if use_channels_last(q, self.out.weight):
+            return self._forward_channels_last(q, mask)
         for block in self.blocks:
             if mask is not None and isinstance(block.conv, nn.ConvTranspose1d):
                 mask = upsample_mask(mask)
             q = block(q, mask)
         y = self.out(q)
+        return y if mask is None else y * as_channel_mask(mask, y.dtype)
+
+    def _forward_channels_last(self, q: Tensor, mask: Tensor | None) -> Tensor:
+        h = to_channels_last(q)
+        for block in self.blocks:
+            if mask is not None and isinstance(block.conv, nn.ConvTranspose1d):
+                mask = upsample_mask(mask)
+            h = block(h, mask)
+        y = conv_channels_last(self.out, h).squeeze(2)  # (B, C, N), in memory (B, N, C)
         return y if mask is None else y * as_channel_mask(mask, y.dtype)
 
     def _forward_rows(self, q: Tensor, mask: Tensor | None) -> Tensor:

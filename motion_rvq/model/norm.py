@@ -21,7 +21,8 @@ class MaskedBatchNorm1d(nn.Module):
     stats, and the backward carries the gradient through the global statistics to every rank.
     Statistics are computed in float32 whatever the input dtype (autocast).
 
-    x: (B, C, N); mask: (B, N) bool or None (all frames real). Padded outputs are zero.
+    x: (B, C, N), or (B, C, 1, N) (the networks' channels-last activations); mask: (B, N) bool
+    or None (all frames real). Padded outputs are zero.
     """
 
     def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1) -> None:
@@ -40,6 +41,8 @@ class MaskedBatchNorm1d(nn.Module):
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         m = as_channel_mask(mask, x.dtype)  # (B, 1, N)
+        if m is not None and x.dim() == 4:
+            m = m.unsqueeze(2)  # (B, 1, 1, N)
         train = self.training
         if train and distributed.world_size() > 1:
             return self._synchronised(x, m)
@@ -73,17 +76,27 @@ def at_least_float32(x: Tensor) -> Tensor:
     return x.to(torch.promote_types(x.dtype, torch.float32))
 
 
+def per_channel(v: Tensor, x: Tensor) -> Tensor:
+    """A (C,) vector shaped to broadcast over x's channel dimension (dim 1)."""
+    return v.view(1, -1, *([1] * (x.dim() - 2)))
+
+
+def _frame_dims(x: Tensor) -> tuple[int, ...]:
+    """Every dimension of x but the channels' (dim 1)."""
+    return (0, *range(2, x.dim()))
+
+
 def masked_moments(x: Tensor, m: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-channel mean and biased variance of x (B, C, N) over positions where m (B, 1, N) is 1.
+    """Per-channel mean and biased variance of x (B, C, ...) over positions where m (B, 1, ...) is 1.
 
     Returns (mean (C,), var (C,), count (scalar)). With no real position the mean is 0 and the
     variance 1, so normalisation stays finite.
     """
     count = m.sum()
     safe = count.clamp_min(1)
-    mean = (x * m).sum(dim=(0, 2)) / safe
-    centred = (x - mean[None, :, None]) * m
-    var = centred.pow(2).sum(dim=(0, 2)) / safe
+    mean = (x * m).sum(dim=_frame_dims(x)) / safe
+    centred = (x - per_channel(mean, x)) * m
+    var = centred.pow(2).sum(dim=_frame_dims(x)) / safe
     var = torch.where(count > 0, var, torch.ones_like(var))
     return mean, var, count
 
@@ -103,16 +116,21 @@ def combine_moments(counts: Tensor, means: Tensor, m2s: Tensor) -> tuple[Tensor,
 
 
 def channel_sum(x: Tensor) -> Tensor:
-    """(B, C, N) -> (C,): the sum over batch and frames (twice as fast on CPU as sum(dim=(0, 2)))."""
-    return x.sum(dim=2).sum(dim=0)
+    """(B, C, N) -> (C,): the sum over batch and frames (twice as fast on CPU as sum(dim=(0, 2))
+    on (B, C, N) memory). Channels-last (B, C, 1, N): one reduction over the frame rows."""
+    if x.dim() == 3 and x.is_contiguous():
+        return x.sum(dim=2).sum(dim=0)
+    return x.sum(dim=_frame_dims(x))
 
 
 def channel_dot(a: Tensor, b: Tensor) -> Tensor:
-    """(B, C, N) x (B, C, N) -> (C,): sum over batch and frames of a * b, as one batched matmul
-    (no product tensor in memory)."""
-    batch, c, n = a.shape
-    dots = torch.bmm(a.reshape(batch * c, 1, n), b.reshape(batch * c, n, 1))
-    return dots.view(batch, c).sum(dim=0)
+    """(B, C, N) x (B, C, N) -> (C,): sum over batch and frames of a * b; on (B, C, N) memory as
+    one batched matmul (no product tensor in memory), channels-last as a product and a reduction."""
+    if a.dim() == 3 and a.is_contiguous() and b.is_contiguous():
+        batch, c, n = a.shape
+        dots = torch.bmm(a.reshape(batch * c, 1, n), b.reshape(batch * c, n, 1))
+        return dots.view(batch, c).sum(dim=0)
+    return (a * b).sum(dim=_frame_dims(a))
 
 
 class _MaskedBatchNorm(torch.autograd.Function):
@@ -133,12 +151,12 @@ class _MaskedBatchNorm(torch.autograd.Function):
         n = count.clamp_min(1)
         xm = xf * mf
         mean = channel_sum(xm) / n
-        centred = torch.addcmul(xm, mf, -mean[None, :, None])  # (x - mean) * m
+        centred = torch.addcmul(xm, mf, -per_channel(mean, xm))  # (x - mean) * m
         var = channel_dot(centred, centred) / n
         var = torch.where(count > 0, var, torch.ones_like(var))
         invstd = torch.rsqrt(var + eps)
         scale = weight.to(xf.dtype) * invstd
-        y = (centred * scale[None, :, None]).add_(bias.to(xf.dtype)[None, :, None]).mul_(mf)
+        y = (centred * per_channel(scale, centred)).add_(per_channel(bias.to(xf.dtype), centred)).mul_(mf)
         ctx.save_for_backward(centred, mf, scale, invstd, n)
         ctx.mark_non_differentiable(mean, var, count)
         return y.to(torch.promote_types(x.dtype, weight.dtype)), mean, var, count
@@ -151,9 +169,9 @@ class _MaskedBatchNorm(torch.autograd.Function):
         sum_gc = channel_dot(g, centred)
         grad_x = None
         if ctx.needs_input_grad[0]:
-            grad_x = g.mul_(scale[None, :, None])  # g is done with: its sums are taken
-            grad_x.addcmul_(centred, (-scale * invstd.square() * sum_gc / n)[None, :, None])
-            grad_x.addcmul_(mf, (-scale * sum_g / n)[None, :, None])
+            grad_x = g.mul_(per_channel(scale, g))  # g is done with: its sums are taken
+            grad_x.addcmul_(centred, per_channel(-scale * invstd.square() * sum_gc / n, g))
+            grad_x.addcmul_(mf, per_channel(-scale * sum_g / n, g))
             grad_x = grad_x.to(grad_y.dtype)
         grad_weight = (sum_gc * invstd).to(scale.dtype) if ctx.needs_input_grad[2] else None
         grad_bias = sum_g if ctx.needs_input_grad[3] else None
@@ -181,8 +199,8 @@ class _SyncMaskedBatchNorm(torch.autograd.Function):
         c = x.shape[1]
         mean, var, count = combine_moments(gathered[:, 0], gathered[:, 1 : 1 + c], gathered[:, 1 + c :])
         invstd = torch.rsqrt(var + eps)
-        xhat = (xf - mean[None, :, None]) * invstd[None, :, None]
-        y = torch.addcmul(bias.to(xf.dtype)[None, :, None], xhat, weight.to(xf.dtype)[None, :, None])
+        xhat = (xf - per_channel(mean, xf)) * per_channel(invstd, xf)
+        y = torch.addcmul(per_channel(bias.to(xf.dtype), xf), xhat, per_channel(weight.to(xf.dtype), xf))
         if m is not None:
             y = y * mf
         ctx.save_for_backward(x, mf if m is not None else None, weight, mean, invstd, count)
@@ -194,16 +212,16 @@ class _SyncMaskedBatchNorm(torch.autograd.Function):
     def backward(ctx, grad_y: Tensor, *_):
         x, mf, weight, mean, invstd, count = ctx.saved_tensors
         g = grad_y.to(mean.dtype) if mf is None else grad_y.to(mean.dtype) * mf
-        xhat = (x.to(mean.dtype) - mean[None, :, None]) * invstd[None, :, None]
-        sum_g = g.sum(dim=(0, 2))
-        sum_g_xhat = (g * xhat).sum(dim=(0, 2))
+        xhat = (x.to(mean.dtype) - per_channel(mean, x)) * per_channel(invstd, x)
+        sum_g = g.sum(dim=_frame_dims(g))
+        sum_g_xhat = (g * xhat).sum(dim=_frame_dims(g))
         totals = torch.cat([sum_g, sum_g_xhat])
         distributed.all_reduce_sum_(totals)  # every rank, always: the collective must match
         n = count.clamp_min(1)
         c = x.shape[1]
         mean_g, mean_g_xhat = totals[:c] / n, totals[c:] / n
-        scale = (weight.to(invstd.dtype) * invstd)[None, :, None]
-        grad_x = (g - mean_g[None, :, None] - xhat * mean_g_xhat[None, :, None]) * scale
+        scale = per_channel(weight.to(invstd.dtype) * invstd, g)
+        grad_x = (g - per_channel(mean_g, g) - xhat * per_channel(mean_g_xhat, g)) * scale
         if mf is not None:
             grad_x = grad_x * mf
         grad_weight = sum_g_xhat.to(weight.dtype) if ctx.needs_input_grad[2] else None

@@ -1,4 +1,6 @@
-"""The encoder's and decoder's blocks on CPU as plain matrix products over frame rows.
+"""The encoder's and decoder's blocks on CPU as plain matrix products over frame rows (and when
+the networks take that path or the channels-last one instead: `use_row_layout`,
+`use_channels_last`).
 
 Where torch.mm is the CPU's fastest GEMM (`cpu_gemm`), torch's convolution (oneDNN) runs these
 kernel-3 layers well below its rate, and its backward further still, most of all at the short
@@ -44,7 +46,8 @@ _enabled = True
 @contextlib.contextmanager
 def disabled() -> Iterator[None]:
     """Within it the networks run as their torch modules everywhere (comparisons, benchmarks, and
-    forward hooks on the convolutions, which the row layout does not call)."""
+    forward hooks on the convolutions, which neither the row layout nor the channels-last path
+    calls)."""
     global _enabled
     before, _enabled = _enabled, False
     try:
@@ -67,6 +70,24 @@ def use_row_layout(x: Tensor, weight: Tensor) -> bool:
         and not torch.compiler.is_compiling()
         and distributed.world_size() == 1
         and gemm_engine() == "blas"
+    )
+
+
+def use_channels_last(x: Tensor, weight: Tensor) -> bool:
+    """Whether a network call on x (B, C, N) runs its convolutions as 2-D ones on channels-last
+    activations (B, C, 1, N), in memory (B, N, C): frames as rows, as here, but through oneDNN's
+    own convolutions. Eager float32 on the CPU where oneDNN is the GEMM engine
+    (`cpu_gemm.engine()`): there its channels-last kernels run the seed model's layers 1.15x
+    (512 -> 512) to 1.6x (512 -> 263) as fast as on (B, C, N) memory, forward and backward."""
+    return (
+        _enabled
+        and x.device.type == "cpu"
+        and x.dim() == 3
+        and x.dtype == torch.float32
+        and weight.dtype == torch.float32
+        and not _cpu_autocast()
+        and not torch.compiler.is_compiling()
+        and gemm_engine() == "onednn"
     )
 
 
