@@ -77,8 +77,9 @@ def use_channels_last(x: Tensor, weight: Tensor) -> bool:
     """Whether a network call on x (B, C, N) runs its convolutions as 2-D ones on channels-last
     activations (B, C, 1, N), in memory (B, N, C): frames as rows, as here, but through oneDNN's
     own convolutions. Eager float32 on the CPU where oneDNN is the GEMM engine
-    (`cpu_gemm.engine()`): there its channels-last kernels run the seed model's layers 1.15x
-    (512 -> 512) to 1.6x (512 -> 263) as fast as on (B, C, N) memory, forward and backward."""
+    (`cpu_gemm.engine()`): there its channels-last kernels run the seed model's layers faster
+    than on (B, C, N) memory, the backward and the 263-channel output layer most of all
+    (benchmarks/bench_train.py compares the bare step both ways)."""
     return (
         _enabled
         and x.device.type == "cpu"
