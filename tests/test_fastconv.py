@@ -121,7 +121,7 @@ def blas_gemm():
         yield
 
 
-def test_the_networks_take_the_row_layout_only_eager_in_float32_on_the_cpu(blas_gemm):
+def test_the_networks_take_a_fast_cpu_path_only_eager_in_float32_on_the_cpu(blas_gemm):
     torch.manual_seed(0)
     model = RVQVAE(input_dim=12, output_dim=12, latent_dim=8, hidden_dim=16)
     calls = []
@@ -153,6 +153,9 @@ def test_the_networks_take_the_row_layout_only_eager_in_float32_on_the_cpu(blas_
             with rowconv.disabled():
                 model(x)
             assert len(calls) == 6
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                model(x)
+            assert len(calls) == 7
 
 
 @pytest.fixture(params=["blas", "onednn"])
