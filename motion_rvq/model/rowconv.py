@@ -299,9 +299,8 @@ class _ReluNormRows(torch.autograd.Function):
             count = torch.tensor(float(layout.batch * layout.n), dtype=a.dtype)
         total = count.clamp_min(1)
         mean = column_sum(a) / total
-        centred = a - mean
-        if m is not None:
-            centred.mul_(m)
+        # (a - mean) m in one pass: a is already 0 at padded rows, so it is a - m mean
+        centred = a - mean if m is None else torch.addcmul(a, m, -mean)
         var = column_dot(centred, centred) / total
         var = torch.where(count > 0, var, torch.ones_like(var))
         invstd = torch.rsqrt(var + eps)
