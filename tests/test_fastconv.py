@@ -114,21 +114,23 @@ def test_both_networks_whole_equal_the_torch_modules(ratio, masked, train, path)
         assert close(b1[k].double(), b2[k].double()), k
 
 
-@pytest.fixture
-def blas_gemm():
-    """The row layout's precondition, on any machine: torch.mm is the faster CPU GEMM."""
-    with cpu_gemm.using("blas"):
-        yield
+@pytest.fixture(params=["blas", "onednn"])
+def either_engine(request):
+    """Each CPU GEMM engine in turn, and so each fast path: the row layout, channels-last."""
+    if request.param == "onednn" and not cpu_gemm.onednn_available():
+        pytest.skip("this torch has no oneDNN")
+    with cpu_gemm.using(request.param):
+        yield request.param
 
 
-def test_the_networks_take_a_fast_cpu_path_only_eager_in_float32_on_the_cpu(blas_gemm):
+def test_the_networks_take_a_fast_cpu_path_only_eager_in_float32_on_the_cpu(either_engine):
     torch.manual_seed(0)
     model = RVQVAE(input_dim=12, output_dim=12, latent_dim=8, hidden_dim=16)
     calls = []
     model.encoder.blocks[0].conv.register_forward_hook(lambda *_: calls.append(1))
     x = torch.randn(2, 12, 16)
     model(x)
-    assert calls == []  # the row layout: the module is not called
+    assert calls == []  # the row layout (blas) or channels-last (onednn): the module is not called
     with rowconv.disabled():
         model(x)
     assert len(calls) == 1
@@ -138,33 +140,12 @@ def test_the_networks_take_a_fast_cpu_path_only_eager_in_float32_on_the_cpu(blas
     model.encoder.double()(x.double())
     assert len(calls) == 3
     model.encoder.float()
-    odd = torch.randn(2, 12, 18)  # not a multiple of the ratio: RVQVAE pads it, then the row layout
-    model(odd)
-    assert len(calls) == 3
-    model.encoder(odd)  # the encoder alone, on a length it cannot halve twice: the modules
-    assert len(calls) == 4
-    if cpu_gemm.onednn_available():
-        with cpu_gemm.using("onednn"):  # where oneDNN is the faster GEMM: the channels-last path
-            model(x)
-            assert len(calls) == 4
-            model.encoder.double()(x.double())  # oneDNN has no float64: the modules
-            assert len(calls) == 5
-            model.encoder.float()
-            with rowconv.disabled():
-                model(x)
-            assert len(calls) == 6
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                model(x)
-            assert len(calls) == 7
-
-
-@pytest.fixture(params=["blas", "onednn"])
-def either_engine(request):
-    """Each CPU GEMM engine in turn, and so each fast path: the row layout, channels-last."""
-    if request.param == "onednn" and not cpu_gemm.onednn_available():
-        pytest.skip("this torch has no oneDNN")
-    with cpu_gemm.using(request.param):
-        yield request.param
+    if either_engine == "blas":
+        odd = torch.randn(2, 12, 18)  # not a multiple of the ratio: RVQVAE pads it, then the row layout
+        model(odd)
+        assert len(calls) == 3
+        model.encoder(odd)  # the encoder alone, on a length it cannot halve twice: the modules
+        assert len(calls) == 4
 
 
 @pytest.mark.parametrize("masked", [False, True])

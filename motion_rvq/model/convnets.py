@@ -55,6 +55,11 @@ def conv_channels_last(conv: nn.Module, x4: Tensor) -> Tensor:
     return F.conv2d(x4, weight, conv.bias, (1, conv.stride[0]), (0, conv.padding[0]))
 
 
+def apply_conv(conv: nn.Module, x: Tensor) -> Tensor:
+    """`conv` on (B, C, N) x as the module, on channels-last (B, C, 1, N) x as its 2-D form."""
+    return conv_channels_last(conv, x) if x.dim() == 4 else conv(x)
+
+
 class ConvBlock(nn.Module):
     """Conv1d (or ConvTranspose1d, stride 2) -> ReLU -> masked BatchNorm. x: (B, C_in, N)."""
 
@@ -73,11 +78,9 @@ class ConvBlock(nn.Module):
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
         """mask: (B, N_out) bool for the block's output resolution, or None. x may also be
         channels-last (B, C_in, 1, N) (`to_channels_last`), and so is then the output."""
-        if x.dim() != 4:
-            return self.norm(torch.relu(self.conv(x)), mask)
-        h = conv_channels_last(self.conv, x)
-        if mask is None or distributed.world_size() > 1:
-            return self.norm(torch.relu(h), mask)  # unmasked: torch's channels-last batch norm
+        h = apply_conv(self.conv, x)
+        if x.dim() != 4 or mask is None or distributed.world_size() > 1:
+            return self.norm(torch.relu(h), mask)  # channels-last unmasked: torch's channels-last kernels
         b, c, _, n = h.shape  # eager and masked: the row layout's fused ReLU + BatchNorm, on frame rows
         rows, _ = relu_norm_rows(h.permute(0, 2, 3, 1).reshape(b * n, c), Layout(b, 0, n),
                                  _row_mask(mask, h.dtype), self.norm, 0)  # fmt: skip
@@ -127,19 +130,18 @@ class MotionEncoder(nn.Module):
             return self._forward_rows(x, mask)
         if use_channels_last(x, self.blocks[0].conv.weight):
             return self._forward_channels_last(x, mask)
+        return self._forward_blocks(x, mask)
+
+    def _forward_channels_last(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
+        z, mask = self._forward_blocks(to_channels_last(x), mask)
+        return z.squeeze(2), mask  # (B, C, n), in memory (B, n, C)
+
+    def _forward_blocks(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
         for block in self.blocks:
             if mask is not None and block.conv.stride[0] == 2:
                 mask = downsample_mask(mask)
             x = block(x, mask)
         return x, mask
-
-    def _forward_channels_last(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
-        h = to_channels_last(x)
-        for block in self.blocks:
-            if mask is not None and block.conv.stride[0] == 2:
-                mask = downsample_mask(mask)
-            h = block(h, mask)
-        return h.squeeze(2), mask  # (B, C, n), in memory (B, n, C)
 
     def _forward_rows(self, x: Tensor, mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
         kinds = [STRIDE2 if block.conv.stride[0] == 2 else STRIDE1 for block in self.blocks]
@@ -189,20 +191,18 @@ class MotionDecoder(nn.Module):
             return self._forward_rows(q, mask)
         if use_channels_last(q, self.out.weight):
             return self._forward_channels_last(q, mask)
+        return self._forward_blocks(q, mask)
+
+    def _forward_channels_last(self, q: Tensor, mask: Tensor | None) -> Tensor:
+        return self._forward_blocks(to_channels_last(q), mask)  # (B, C, N), in memory (B, N, C)
+
+    def _forward_blocks(self, q: Tensor, mask: Tensor | None) -> Tensor:
         for block in self.blocks:
             if mask is not None and isinstance(block.conv, nn.ConvTranspose1d):
                 mask = upsample_mask(mask)
             q = block(q, mask)
-        y = self.out(q)
-        return y if mask is None else y * as_channel_mask(mask, y.dtype)
-
-    def _forward_channels_last(self, q: Tensor, mask: Tensor | None) -> Tensor:
-        h = to_channels_last(q)
-        for block in self.blocks:
-            if mask is not None and isinstance(block.conv, nn.ConvTranspose1d):
-                mask = upsample_mask(mask)
-            h = block(h, mask)
-        y = conv_channels_last(self.out, h).squeeze(2)  # (B, C, N), in memory (B, N, C)
+        y = apply_conv(self.out, q)
+        y = y.squeeze(2) if y.dim() == 4 else y
         return y if mask is None else y * as_channel_mask(mask, y.dtype)
 
     def _forward_rows(self, q: Tensor, mask: Tensor | None) -> Tensor:

@@ -7,8 +7,8 @@ below) reaches there. Measured on an AMD EPYC with AVX-512, 2 threads, 4096x256 
 torch.mm 239 GFLOP/s, oneDNN 467 (`benchmarks/bench_quantizer.py` prints both on any machine).
 
 Where oneDNN is the faster engine ("onednn"), the quantizer's distance matmuls go through it
-and the encoder and decoder run as torch's convolutions instead of the row layout (rowconv.py,
-which is built on torch.mm). Elsewhere ("blas") both stay on torch.mm. The choice follows from
+and the encoder and decoder run as oneDNN's channels-last convolutions instead of the row
+layout (rowconv.py, which is built on torch.mm). Elsewhere ("blas") both stay on torch.mm. The choice follows from
 the processor (a fixed rule, not a timing: the same machine always computes the same numbers)
 and can be set with the environment variable MOTION_RVQ_CPU_GEMM=auto|blas|onednn.
 """

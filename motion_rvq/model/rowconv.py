@@ -56,11 +56,8 @@ def disabled() -> Iterator[None]:
         _enabled = before
 
 
-def use_row_layout(x: Tensor, weight: Tensor) -> bool:
-    """Whether a network call on x runs in the row layout: eager, float32, CPU, no autocast, one
-    process (under data parallelism the BatchNorm statistics are pooled by the (B, C, N) path),
-    where torch.mm is the faster GEMM (`cpu_gemm.engine()`: where oneDNN is, its convolutions
-    beat the row layout)."""
+def _eager_float32_cpu(x: Tensor, weight: Tensor) -> bool:
+    """What both fast CPU paths need: on, eager, float32 (input and weights), CPU, no autocast."""
     return (
         _enabled
         and x.device.type == "cpu"
@@ -68,9 +65,15 @@ def use_row_layout(x: Tensor, weight: Tensor) -> bool:
         and weight.dtype == torch.float32
         and not _cpu_autocast()
         and not torch.compiler.is_compiling()
-        and distributed.world_size() == 1
-        and gemm_engine() == "blas"
     )
+
+
+def use_row_layout(x: Tensor, weight: Tensor) -> bool:
+    """Whether a network call on x runs in the row layout: eager, float32, CPU, no autocast, one
+    process (under data parallelism the BatchNorm statistics are pooled by the (B, C, N) path),
+    where torch.mm is the faster GEMM (`cpu_gemm.engine()`: where oneDNN is, its convolutions
+    beat the row layout)."""
+    return _eager_float32_cpu(x, weight) and distributed.world_size() == 1 and gemm_engine() == "blas"
 
 
 def use_channels_last(x: Tensor, weight: Tensor) -> bool:
@@ -80,16 +83,7 @@ def use_channels_last(x: Tensor, weight: Tensor) -> bool:
     (`cpu_gemm.engine()`): there its channels-last kernels run the seed model's layers faster
     than on (B, C, N) memory, the backward and the 263-channel output layer most of all
     (benchmarks/bench_train.py compares the bare step both ways)."""
-    return (
-        _enabled
-        and x.device.type == "cpu"
-        and x.dim() == 3
-        and x.dtype == torch.float32
-        and weight.dtype == torch.float32
-        and not _cpu_autocast()
-        and not torch.compiler.is_compiling()
-        and gemm_engine() == "onednn"
-    )
+    return _eager_float32_cpu(x, weight) and x.dim() == 3 and gemm_engine() == "onednn"
 
 
 def _cpu_autocast() -> bool:
