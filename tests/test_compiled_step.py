@@ -23,9 +23,11 @@ TINY = dict(
     dead_code_threshold=2.0,  # codes die and restart within three steps
 )
 # the aten ops behind a host read: .item() / bool() / int() / float() of a tensor, and the ops
-# whose output shape depends on the data (boolean indexing, nonzero, masked_select, unique)
+# whose output shape depends on the data (boolean indexing, nonzero, masked_select, unique); and
+# a tensor made from host data (torch.tensor(x, device=...)): on a GPU a copy from the host that waits
 HOST_READS = {
     "_local_scalar_dense",
+    "lift_fresh",
     "nonzero",
     "masked_select",
     "_unique2",
@@ -126,12 +128,14 @@ def compiled_and_eager_steps_agree() -> None:
         assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("padded", [True, False])
-def test_no_value_is_read_back_to_the_host_in_the_step(padded):
+@pytest.mark.parametrize("mask_kind", ["padded", "all real", "none"])
+def test_no_value_is_read_back_to_the_host_in_the_step(mask_kind):
     module = initialised_module()
     motion, mask = batch(2)
-    if not padded:
+    if mask_kind == "all real":
         mask = torch.ones_like(mask)
+    elif mask_kind == "none":  # an unpadded batch, as the host found it
+        mask = None
     depth = module.model.quantizer.draw_num_active()  # the host's decision, before the step
     with NoHostReads():
         _, total, _, _, _, _ = module._model_step(motion, mask, depth)

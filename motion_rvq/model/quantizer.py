@@ -230,7 +230,7 @@ class VectorQuantizer(nn.Module):
             return self.codebook
         table = self.workspace.get("table", (self.num_embeddings + 1, self.dim), self.codebook)
         table[: self.num_embeddings] = self.codebook
-        table[self.num_embeddings] = 0.0
+        table[self.num_embeddings].zero_()
         return table
 
     @torch.no_grad()
@@ -508,7 +508,8 @@ def residual_quantize(
         padded = None if valid is None else ~valid
         if padded is not None:
             x.masked_fill_(padded.unsqueeze(1), 0.0)
-        real = valid.sum() if valid is not None else torch.tensor(m, device=z.device)
+        # a fill, not torch.tensor(m, device=...): on a GPU that is a copy from the host, which waits
+        real = valid.sum() if valid is not None else torch.full((), m, dtype=torch.long, device=z.device)
         tables = [layer.code_table(valid is not None) for layer in layers]
         need_grad = zf.requires_grad and torch.is_grad_enabled()
         search = _search(
