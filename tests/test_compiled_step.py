@@ -4,7 +4,9 @@ the same numbers compiled and eager, and no value read back from the device insi
 from __future__ import annotations
 
 import copy
+import traceback
 
+import lightning as L
 import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
@@ -144,6 +146,72 @@ def test_no_value_is_read_back_to_the_host_in_the_step(mask_kind):
         module.model.encode_to_tokens(motion, mask)
     with pytest.raises(AssertionError, match="host read"), NoHostReads():
         bool(total > 0)  # the guard itself works
+
+
+class DeviceReads(TorchDispatchMode):
+    """Records the Python call sites of every value read back to the host while `on` (the ops
+    of HOST_READS but a tensor made from host data, which the loop does on purpose for host values)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.on = False
+        self.sites: list[list[str]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.overloadpacket.__name__
+        if self.on and name in HOST_READS and name != "lift_fresh":
+            self.sites.append([f"{f.name} ({f.filename}:{f.lineno})" for f in traceback.extract_stack()])
+        return func(*args, **(kwargs or {}))
+
+
+class ReadWindow(L.Callback):
+    """Opens `reads` over every training step after the first (the codebooks' initialisation,
+    a host decision), with what Lightning does between the steps of an epoch; closed for
+    validation and between epochs (a DataLoader draws its epoch's seed on the host)."""
+
+    reads: DeviceReads | None = None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self.reads.on = trainer.global_step >= 1
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if trainer.global_step >= trainer.max_steps:  # the last: the final validation sets up next
+            self.reads.on = False
+
+    def on_train_epoch_end(self, trainer, pl_module):
+        self.reads.on = False
+
+    def on_validation_start(self, trainer, pl_module):
+        self.reads.on = False
+
+    def on_train_end(self, trainer, pl_module):
+        self.reads.on = False
+
+
+def test_a_real_fit_reads_no_value_back_in_its_training_steps(tmp_path, compose, tiny_training):
+    """Lightning's loop around the step too, through the real run_training: no training step
+    reads a device value back between the scalars' reads (every log_every_n_steps, one
+    .tolist()). Neither a progress-bar value (Lightning reads those back at every step, so none
+    is logged) nor the non-finite-loss check (the fused AdamW skips a flagged update on the
+    device). The one read left is the dropout depth's draw from torch's CPU generator, a host
+    tensor also when training on a GPU."""
+    from omegaconf import OmegaConf
+
+    from motion_rvq.training.fit import run_training
+
+    cfg = compose(
+        "train", *tiny_training, "trainer.max_steps=12", "trainer.log_every_n_steps=5",
+        "trainer.val_check_interval=1000", outside_run=True,
+    )  # fmt: skip
+    OmegaConf.set_struct(cfg, False)
+    cfg.callbacks.extra = [{"_target_": f"{__name__}.ReadWindow"}]
+    ReadWindow.reads = reads = DeviceReads()
+    with reads:
+        metrics = run_training(cfg, tmp_path)
+    assert metrics["status"] == "completed"
+    elsewhere = [s for s in reads.sites if not any(site.startswith("draw_num_active ") for site in s)]
+    assert not elsewhere, "a device value read back in a training step, at:\n" + "\n".join(elsewhere[0][-12:])
+    assert reads.sites, "the dropout draw's host reads should be seen: the window is open"
 
 
 def test_a_compiled_module_trains_at_every_dropout_depth_padded_or_not_then_validates():

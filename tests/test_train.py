@@ -199,19 +199,60 @@ def test_the_same_seed_gives_the_same_metrics_and_another_seed_does_not(commands
     assert metrics(other)["val/mpjpe_mm"] != metrics(run)["val/mpjpe_mm"]
 
 
-def test_a_non_finite_loss_stops_training_naming_the_step_and_term(train):
+@pytest.mark.parametrize("log_every", [1, 10])
+def test_a_non_finite_loss_stops_training_naming_the_step_and_term(train, log_every):
+    """Read back at every step (the CPU default) or every 10 (as trainer=gpu reads every 50): the
+    same step named, and no checkpoint written after it."""
     proc = train(
         "optim.lr=1e30",
         "optim.warmup_steps=0",
         "callbacks.checkpoint.every_n_train_steps=1",
+        f"trainer.log_every_n_steps={log_every}",
         steps=30,
         check=False,
     )
     run = proc.run_dir
     assert proc.returncode != 0
     last = proc.stderr.strip().splitlines()[-1]
-    assert "not finite at step" in last and "Traceback" not in proc.stderr
+    assert "not finite at step 1:" in last and "Traceback" not in proc.stderr
     m = metrics(run)
-    assert m["status"] == "failed" and "not finite at step" in m["error"]
+    assert m["status"] == "failed" and "not finite at step 1:" in m["error"]
     ckpt = state(run)  # the last good checkpoint loads
+    assert ckpt["global_step"] == 1  # the model after step 0's update: none later was written
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+
+
+def test_the_fused_adamw_skips_a_non_finite_step_on_the_device_and_the_check_names_it():
+    from motion_rvq.training.guard import LossGuard, NonFiniteLossError
+    from motion_rvq.training.module import adamw
+
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(5, 3)), torch.nn.Parameter(torch.randn(3))]
+    opt = adamw(params, lr=0.1, weight_decay=0.1)
+    assert opt.defaults["fused"]
+    guard = LossGuard()
+
+    def step(n: int, loss: float) -> None:
+        for p in params:
+            p.grad = torch.randn_like(p)
+        parts = {"loss": torch.tensor(loss), "rec": torch.tensor(loss), "commit": torch.tensor(0.5)}
+        guard.before_update(opt, n, parts, on_device=True)  # no host read: the flag goes to the kernel
+        opt.step()
+
+    step(0, 1.0)
+    weights = [p.detach().clone() for p in params]
+    moments = [{k: v.clone() for k, v in opt.state[p].items()} for p in params]
+    step(1, float("nan"))
+    for p, w, m in zip(params, weights, moments, strict=True):
+        assert torch.equal(p, w)  # the update skipped, the optimizer state as it was
+        assert all(torch.equal(opt.state[p][k], v) for k, v in m.items())
+    guard.check(before=1)  # step 0 was fine
+    with pytest.raises(NonFiniteLossError, match=r"not finite at step 1: loss=nan, rec=nan \("):
+        guard.check()
+    step(2, 1.0)  # a finite step updates again
+    assert not torch.equal(params[0], weights[0])
+
+    plain = LossGuard()  # an optimizer that cannot skip by itself: the check is a host read, now
+    loop = torch.optim.AdamW(params, lr=0.1, foreach=False)
+    with pytest.raises(NonFiniteLossError, match="not finite at step 7: loss=inf"):
+        plain.before_update(loop, 7, {"loss": torch.tensor(float("inf"))}, on_device=True)

@@ -339,8 +339,8 @@ def test_log_records_print_above_a_live_rich_bar(capsys):
 def test_step_scalars_reach_tensorboard_at_every_step_with_one_self_log(tmp_path, compose):
     """With log_every_n_steps=3 and gradient accumulation, every optimizer step's scalars are
     written once, at their own step, with the last micro-batch's values (as the callbacks saw
-    them in callback_metrics), the last steps on train end; Lightning's self.log only carries
-    the progress bar's loss."""
+    them in callback_metrics), the last steps on train end; nothing goes through Lightning's
+    self.log in training (its progress-bar values are read back at every step)."""
     import lightning as L
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
@@ -379,7 +379,7 @@ def test_step_scalars_reach_tensorboard_at_every_step_with_one_self_log(tmp_path
     assert {f"train/perplexity_q{i}" for i in range(layers)} <= set(scalars)
     assert [s for s, _ in scalars["train/active_quantizers"]] == list(range(7))
     assert all(v == layers for _, v in scalars["train/active_quantizers"])
-    assert all(k == ["training_step.loss"] for k in keys), keys[0]
+    assert all(k == [] for k in keys), keys[0]
 
 
 def test_a_checkpoint_writes_the_step_scalars_before_it(tmp_path, compose):

@@ -9,6 +9,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.callbacks.progress import ProgressBar
 from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
@@ -302,14 +303,25 @@ class LogsAboveBar:
         self.saved = {}
 
 
+class LossTQDMProgressBar(TQDMProgressBar):
+    """Lightning's tqdm bar with the latest training loss, read back when the bar redraws (every
+    `refresh_rate` steps). The loss is not logged with `prog_bar=True`: Lightning would read every
+    progress-bar value back at every step, whatever bar is shown."""
+
+    def get_metrics(self, trainer: Any, pl_module: Any) -> dict[str, Any]:
+        items = super().get_metrics(trainer, pl_module)
+        loss = trainer.callback_metrics.get("train/loss")
+        if loss is not None:
+            items["loss"] = f"{float(loss):.4f}"
+        return items
+
+
 def make_progress_bar(kind: str):
     """The progress bar callback for `callbacks.progress_bar` (rich | tqdm | none)."""
     if kind == "none":
         return None
     if kind == "tqdm":
-        from lightning.pytorch.callbacks import TQDMProgressBar
-
-        return TQDMProgressBar()
+        return LossTQDMProgressBar()
     if kind == "rich":
         return StepProgressBar()
     raise ValueError(f"callbacks.progress_bar={kind!r}: expected rich, tqdm or none")

@@ -29,6 +29,7 @@ from motion_rvq.metrics import (
 )
 from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import QuantizerStats, code_perplexity, code_usage
+from motion_rvq.training.guard import LossGuard
 from motion_rvq.training.scalars import StepScalars
 
 LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
@@ -56,10 +57,6 @@ def keep_protocol_motions(batch: dict[str, Any]) -> dict[str, Any]:
     out |= {k: v for k, v in batch.items() if k not in out}
     out[PROTOCOL_KEPT] = True
     return out
-
-
-class NonFiniteLossError(RuntimeError):
-    """The training loss became NaN or Inf."""
 
 
 def warmup_then(
@@ -181,6 +178,7 @@ class RVQVAEModule(L.LightningModule):
         self._compiled_step = None
         self._last_loss: dict[str, Tensor] | None = None
         self._scalars = StepScalars()  # the training step's scalars, to the loggers
+        self._loss_guard = LossGuard()  # a non-finite loss: the update skipped on the device, then a stop
 
     def configure_model(self) -> None:
         """Compile the whole step (`_model_step`: RVQVAE forward, quantizer and loss), once, in each
@@ -243,7 +241,7 @@ class RVQVAEModule(L.LightningModule):
     # ------------------------------------------------------------------ training
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         _, stats, active, total, parts, _ = self._forward(batch)
-        self._last_loss = parts  # checked for finiteness before the optimizer step, not here
+        self._last_loss = parts  # checked for finiteness before the optimizer step (training/guard.py)
         device = {f"train/{k}": parts[k] for k in LOSS_TERMS}
         for i, counts in enumerate(stats.counts):
             device[f"train/perplexity_q{i}"] = code_perplexity(counts)
@@ -251,29 +249,28 @@ class RVQVAEModule(L.LightningModule):
         lr = self.optimizers().param_groups[0]["lr"] if self._trainer is not None else self.optim_cfg["lr"]
         host = {"train/active_quantizers": float(active), "train/lr": float(lr)}
         # no Lightning self.log per key (see training/scalars.py): one stacked record per step
+        # nothing through self.log either: Lightning reads every progress-bar value back at every step
         self._scalars.record(self._trainer, self.global_step, device, host)
-        self.log("loss", parts["loss"], prog_bar=True, logger=False, batch_size=batch["motion"].shape[0])
         return total
 
     def on_train_batch_end(self, outputs: Any, batch: Any, batch_idx: int) -> None:
         if self._scalars.due(self.trainer, self.global_step):
             self._scalars.flush(self.trainer, before=self.global_step)  # the steps whose update is done
+            self._loss_guard.check(before=self.global_step)
 
     def on_train_end(self) -> None:
         self._scalars.flush(self.trainer)
+        self._loss_guard.check()
 
     def on_before_optimizer_step(self, optimizer: Any) -> None:
-        """A non-finite loss stops training before it reaches the weights: the one value read
-        back per step, after the backward (Lightning reads the logged values then too)."""
-        parts = self._last_loss
-        if parts is None or bool(torch.isfinite(parts["loss"])):
+        """A non-finite loss never reaches the weights: with the fused AdamW the update skips
+        itself on the device and the run stops when the flag is next read (training/guard.py);
+        otherwise the check is a host read here."""
+        if self._last_loss is None:
             return
-        bad = [k for k in LOSS_TERMS if not torch.isfinite(parts[k])]
-        raise NonFiniteLossError(
-            f"training loss is not finite at step {self.global_step}: "
-            + ", ".join(f"{k}={float(parts[k])}" for k in bad)
-            + " (the last good checkpoint is untouched; lower optim.lr or enable gradient clipping)"
-        )
+        precision = getattr(self._trainer, "precision_plugin", None)
+        scaled = getattr(precision, "scaler", None) is not None  # 16-bit AMP: its GradScaler sets found_inf
+        self._loss_guard.before_update(optimizer, self.global_step, self._last_loss, on_device=not scaled)
 
     def configure_optimizers(self):
         cfg = self.optim_cfg
@@ -294,6 +291,7 @@ class RVQVAEModule(L.LightningModule):
 
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
+        self._loss_guard.check(before=self.global_step)  # no validation of a model past a non-finite step
         sanity = self._trainer is not None and self.trainer.sanity_checking
         self._fid_now = bool(self._evaluator) and not sanity and self.validations % self.fid_every_n_val == 0
         if self._fid_now:
@@ -342,6 +340,7 @@ class RVQVAEModule(L.LightningModule):
         return torch.tensor(frechet_distance(*truth, *recon), device=self.device)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        self._loss_guard.check(before=self.global_step)  # no checkpoint after a non-finite step
         checkpoint["fid_validations"] = self.validations
         if self._trainer is not None:  # a run resumed from this checkpoint has every step before it
             self._scalars.flush(self._trainer, before=self.global_step)
