@@ -255,6 +255,7 @@ def update_by_depth(
     tokens = model.encode_to_tokens(motion.transpose(1, 2), mask)
     truth = features_to_joints(motion, mean, std)  # once, for every depth
     for k, metric in enumerate(metrics, start=1):
-        recon = model.decode_from_tokens(tokens[:k])[..., : motion.shape[1]].transpose(1, 2)
+        recon = model.decode_from_tokens(tokens[:k], check_values=False)  # tokens it just made: no read
+        recon = recon[..., : motion.shape[1]].transpose(1, 2)
         metric.update(recon, motion, lengths, mean, std, joints=(features_to_joints(recon, mean, std), truth))
     return tokens

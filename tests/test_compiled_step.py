@@ -166,8 +166,8 @@ class DeviceReads(TorchDispatchMode):
 
 class ReadWindow(L.Callback):
     """Opens `reads` over every training step after the first (the codebooks' initialisation,
-    a host decision), with what Lightning does between the steps of an epoch; closed for
-    validation and between epochs (a DataLoader draws its epoch's seed on the host)."""
+    a host decision), with what Lightning does between the steps of an epoch, and over every
+    validation step; closed between them (a DataLoader draws its epoch's seed on the host)."""
 
     reads: DeviceReads | None = None
 
@@ -184,17 +184,26 @@ class ReadWindow(L.Callback):
     def on_validation_start(self, trainer, pl_module):
         self.reads.on = False
 
+    def on_validation_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
+        self.reads.on = True
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+        self.reads.on = False
+
     def on_train_end(self, trainer, pl_module):
         self.reads.on = False
 
 
-def test_a_real_fit_reads_no_value_back_in_its_training_steps(tmp_path, compose, tiny_training):
+def test_a_real_fit_reads_no_value_back_in_its_training_and_validation_steps(
+    tmp_path, compose, tiny_training
+):
     """Lightning's loop around the step too, through the real run_training: no training step
     reads a device value back between the scalars' reads (every log_every_n_steps, one
     .tolist()). Neither a progress-bar value (Lightning reads those back at every step, so none
     is logged) nor the non-finite-loss check (the fused AdamW skips a flagged update on the
     device). The one read left is the dropout depth's draw from torch's CPU generator, a host
-    tensor also when training on a GPU."""
+    tensor also when training on a GPU. Nor does a validation step (the rate-distortion curve
+    decodes its own tokens unchecked)."""
     from omegaconf import OmegaConf
 
     from motion_rvq.training.fit import run_training
@@ -210,7 +219,9 @@ def test_a_real_fit_reads_no_value_back_in_its_training_steps(tmp_path, compose,
         metrics = run_training(cfg, tmp_path)
     assert metrics["status"] == "completed"
     elsewhere = [s for s in reads.sites if not any(site.startswith("draw_num_active ") for site in s)]
-    assert not elsewhere, "a device value read back in a training step, at:\n" + "\n".join(elsewhere[0][-12:])
+    assert not elsewhere, "a device value read back in a training or validation step, at:\n" + "\n".join(
+        elsewhere[0][-12:]
+    )
     assert reads.sites, "the dropout draw's host reads should be seen: the window is open"
 
 

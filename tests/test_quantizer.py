@@ -138,6 +138,7 @@ def test_masked_steps_are_zero_in_the_output_and_minus_one_in_the_tokens():
     rvq.eval()  # training moved the codebooks after assigning; decode what eval assigns now
     q, tokens, _ = rvq(z, mask)
     torch.testing.assert_close(rvq.decode(tokens), q, rtol=0, atol=1e-5)
+    assert torch.equal(rvq.decode(tokens, check_values=False), rvq.decode(tokens))  # no read, same codes
 
 
 def test_row_argmax_matches_max_indices_including_ties():

@@ -642,8 +642,11 @@ class ResidualVectorQuantizer(nn.Module):
         return residual_quantize(z, mask, layers, update=False, workspace=self.workspace)[1]
 
     @torch.no_grad()
-    def decode(self, tokens: list[Tensor] | Tensor) -> Tensor:
-        """Sum of codes (B, d, n) of a prefix of the layers' indices; -1 (padding) decodes to 0."""
+    def decode(self, tokens: list[Tensor] | Tensor, *, check_values: bool = True) -> Tensor:
+        """Sum of codes (B, d, n) of a prefix of the layers' indices; -1 (padding) decodes to 0.
+
+        `check_values`: that every real step's index lies in [0, K), a clear error for tokens from
+        outside (a host read); off for tokens this quantizer has just made (validation)."""
         tokens = list(tokens)
         if not 1 <= len(tokens) <= self.num_quantizers:
             raise ValueError(f"tokens has {len(tokens)} layers: expected 1..{self.num_quantizers}")
@@ -656,9 +659,10 @@ class ResidualVectorQuantizer(nn.Module):
         for layer, idx in zip(self.layers, tokens, strict=False):
             if tuple(idx.shape) != (b, n):
                 raise ValueError(f"token layers differ in shape: {tuple(idx.shape)} vs {(b, n)}")
-            flat = idx[real]
-            if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= layer.num_embeddings):
-                raise ValueError(f"token values must lie in [0, {layer.num_embeddings}) at real steps")
+            if check_values:
+                flat = idx[real]
+                if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= layer.num_embeddings):
+                    raise ValueError(f"token values must lie in [0, {layer.num_embeddings}) at real steps")
             codes = layer.code_table(True).index_select(
                 0, idx.masked_fill(~real, layer.num_embeddings).reshape(-1)
             )

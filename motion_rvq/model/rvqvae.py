@@ -97,12 +97,13 @@ class RVQVAE(nn.Module):
         return self.quantizer.encode(z, latent_mask, num_layers)
 
     @torch.no_grad()
-    def decode_from_tokens(self, tokens: list[Tensor]) -> Tensor:
-        """Tokens of the first k layers (any 1 <= k <= num_quantizers) -> motion (B, D, n * ratio)."""
+    def decode_from_tokens(self, tokens: list[Tensor], *, check_values: bool = True) -> Tensor:
+        """Tokens of the first k layers (any 1 <= k <= num_quantizers) -> motion (B, D, n * ratio).
+        `check_values`: see `ResidualVectorQuantizer.decode` (off: no host read)."""
         tokens = list(tokens)
         if not tokens:
             raise ValueError("tokens is empty: expected 1..num_quantizers (B, n) tensors")
-        q = self.quantizer.decode(tokens)
+        q = self.quantizer.decode(tokens, check_values=check_values)
         return self.decoder(q, tokens[0] >= 0)  # eval: the same values as no mask where all are real
 
     # ------------------------------------------------------------------ internals

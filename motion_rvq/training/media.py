@@ -41,6 +41,7 @@ class ValidationMedia(L.Callback):
         examples = getattr(pl_module, "val_examples", None)
         if examples:
             motion, recon, lengths, names = examples
+            lengths = lengths.tolist()  # (k,) tensor: read back here, after validation
             shown = range(len(lengths))
             mean, std = pl_module.mean.cpu(), pl_module.std.cpu()
             gt = [

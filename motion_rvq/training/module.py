@@ -163,7 +163,9 @@ class RVQVAEModule(L.LightningModule):
         self.register_buffer("std", torch.ones(dim) if std is None else torch.as_tensor(std).float().clone())
         self._val: dict[str, Tensor] = {}
         self.val_histograms: dict[str, Tensor] = {}
-        self.val_examples: tuple | None = None  # (motion, recon, lengths, names) of the first val motions
+        self.val_examples: tuple | None = (
+            None  # (motion, recon, lengths, names) of the first val motions, tensors but names
+        )
         self.num_examples = int(num_examples)  # callbacks.num_render_motions: drawn after each validation
         # val/<key>: MPJPE, PA-MPJPE (per sequence, per frame) and the acceleration error, in mm
         self.val_errors = torch.nn.ModuleDict(joint_errors(dim))
@@ -385,7 +387,7 @@ class RVQVAEModule(L.LightningModule):
             self.val_examples = (
                 motion[:k].detach(),
                 recon[:k].transpose(1, 2).detach(),
-                lengths[:k].tolist(),
+                lengths[:k].detach(),  # read back by the media callback, after validation
                 list(batch["name"][:k]),
             )
         update_joint_errors(
