@@ -86,7 +86,7 @@ class IdentityCodec(torch.nn.Module):
         self._last = x
         return [torch.zeros(x.shape[0], x.shape[2] // 4, dtype=torch.long)]
 
-    def decode_from_tokens(self, tokens):
+    def decode_from_tokens(self, tokens, *, check_values=True):
         assert self._last is not None
         return self._last
 
