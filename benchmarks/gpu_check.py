@@ -12,7 +12,9 @@ Sized to finish in under 10 minutes on one H100 with the defaults (estimated, no
    `--batch` x `--frames`-frame windows (256 x 64, as MoMask trains its tokenizer) of synthetic
    motion, TensorBoard logging every step (read back as trainer=gpu does), in bf16-mixed and in
    fp32 (and, with time left, in bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
-   `--warmup` warm-up steps (data loading in `--workers` processes included).
+   `--warmup` warm-up steps (data loading in `--workers` processes included); and the host
+   synchronisations in the loop over those steps (`set_sync_debug_mode("warn")`, Lightning's code
+   included): FAIL at more than the scalars' one read per log_every_n_steps steps, give or take one.
 4. The bare step (forward with quantization dropout, loss, backward, AdamW; no Lightning loop,
    whose logging reads values back) on a device-resident padded batch, eager and compiled
    (model.compile's whole-step graph, one per dropout depth), bf16-mixed and fp32, under
@@ -134,6 +136,38 @@ class StepTimer(L.Callback):
             self.end = time.perf_counter()
 
 
+class LoopSyncs(L.Callback):
+    """Host synchronisations in a real fit's loop (Lightning's code and the module's hooks
+    included), counted from the end of step `start` to the end of step `stop`: every warning of
+    `torch.cuda.set_sync_debug_mode("warn")`. Expected: the scalars' one read per
+    `log_every_n_steps` steps. Put after StepTimer, whose own synchronize it must not count."""
+
+    def __init__(self, start: int, stop: int) -> None:
+        self.start, self.stop = start, stop
+        self.count: int | None = None
+        self._catching: warnings.catch_warnings | None = None
+        self._seen: list = []
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if step == self.start:
+            self._catching = warnings.catch_warnings(record=True)
+            self._seen = self._catching.__enter__()
+            warnings.simplefilter("always")
+            torch.cuda.set_sync_debug_mode("warn")
+        elif step == self.stop and self._catching is not None:
+            torch.cuda.set_sync_debug_mode(0)
+            self._catching.__exit__(None, None, None)
+            self._catching = None
+            self.count = sum("synchroniz" in str(w.message) for w in self._seen)
+
+    def on_exception(self, trainer, pl_module, exception) -> None:
+        if self._catching is not None:
+            torch.cuda.set_sync_debug_mode(0)
+            self._catching.__exit__(None, None, None)
+            self._catching = None
+
+
 def compile_every_depth(trainer: L.Trainer, module: L.LightningModule, batch: dict) -> None:
     """Compile the step at every quantization-dropout depth before the timing starts (a fit draws
     new depths as it goes, each one a compile); the module's weights and buffers are put back."""
@@ -179,6 +213,8 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
     model = {"input_dim": 263, "output_dim": 263, "compile": compile_backend or False}  # the seed model
     module = RVQVAEModule(model=model, feature_dim=263, mean=dm.mean, std=dm.std)
     timer = StepTimer(args.warmup, args.device)
+    stop = args.warmup + args.bench_steps - 1  # before the timer's synchronize at the last step
+    syncs = LoopSyncs(args.warmup, stop) if args.device == "cuda" and stop > args.warmup else None
     name = f"{precision}_{compile_backend or 'eager'}"
     logger = RunLogger(save_dir=str(work / name), name="tensorboard", version="", default_hp_metric=False)
     trainer = L.Trainer(
@@ -187,7 +223,7 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
         precision=precision,
         max_steps=args.warmup + args.bench_steps,
         logger=logger,
-        callbacks=[timer],
+        callbacks=[timer] + ([syncs] if syncs else []),
         log_every_n_steps=gpu_log_every_n_steps(),  # as trainer=gpu: every step's scalars, read back in groups
         limit_val_batches=0,
         num_sanity_val_steps=0,
@@ -203,13 +239,26 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
     seconds = timer.end - timer.start
     steps_per_s = args.bench_steps / seconds
     peak = torch.cuda.max_memory_allocated() / 2**30 if args.device == "cuda" else float("nan")
+    counted = stop - args.warmup
+    every = gpu_log_every_n_steps()
+    # the scalars' reads: the module's flush runs after the callbacks' hooks of the same step
+    expected = len([s for s in range(args.warmup, stop) if s % every == 0])
     return {
         "precision": precision,
         "compile": compile_backend or "off",
         "steps_per_s": steps_per_s,
         "frames_per_s": steps_per_s * args.batch * args.frames,
         "peak_gib": peak,
+        "loop_syncs": None if syncs is None else syncs.count,
+        "loop_sync_steps": counted,
+        "loop_syncs_expected": expected,
     }
+
+
+def loop_syncs_ok(t: dict) -> bool:
+    """Whether a throughput fit's loop synchronised with the host no more often than its scalars
+    are read (one per log_every_n_steps steps), give or take one; not counted on CPU."""
+    return t.get("loop_syncs") is None or t["loop_syncs"] <= t["loop_syncs_expected"] + 1
 
 
 def bare_step_run(args: argparse.Namespace, precision: str, compile_backend: str | None) -> dict:
@@ -375,12 +424,17 @@ def main() -> int:
     )
     print(
         f"{'throughput':<12} {'precision':<11} {'compile':<9} {'steps/s':>8} {'frames/s':>11} {'peak GiB':>9}"
+        "  loop host syncs"
     )
     for t in throughput:
+        shown = "n/a (cpu)" if t.get("loop_syncs") is None else (
+            f"{t['loop_syncs']} in {t['loop_sync_steps']} steps (the scalars' reads: {t['loop_syncs_expected']})"
+        )  # fmt: skip
         print(
             f"{'':<12} {t['precision']:<11} {t['compile']:<9} {t['steps_per_s']:>8.2f} "
-            f"{t['frames_per_s']:>11,.0f} {t['peak_gib']:>9.2f}"
+            f"{t['frames_per_s']:>11,.0f} {t['peak_gib']:>9.2f}  {shown}"
         )
+    loop_ok = all(loop_syncs_ok(t) for t in throughput)
     if skipped:
         print(f"{'':<12} ({skipped})")
     print(f"{'bare step':<12} {'precision':<11} {'compile':<9} {'steps/s':>8}  host syncs")
@@ -391,11 +445,12 @@ def main() -> int:
         mpjpe = q.get("val/mpjpe_mm")
         shown = f"{mpjpe:.2f}" if isinstance(mpjpe, float) else "n/a"
         print(f"{'':<12} {q['precision']:<11} {q.get('status', '?'):<9} {shown:>8} {q['wall_s']:>11.0f}")
-    verdict = "PASS" if ok and no_sync else "FAIL"
+    verdict = "PASS" if ok and no_sync and loop_ok else "FAIL"
     diff = f"{rel:+.2%}" if rel is not None else "n/a"
     print(
         f"{verdict}: bf16-mixed val/mpjpe_mm vs fp32 {diff} (limit +-{args.tolerance:.0%}), {args.steps} steps; "
-        f"host synchronisation in the bare step: {'none' if no_sync else 'FOUND'}"
+        f"host synchronisation in the bare step: {'none' if no_sync else 'FOUND'}; "
+        f"in the Lightning loop: {'the scalars reads only' if loop_ok else 'MORE'}"
     )
     print(f"total {time.perf_counter() - start:.0f} s; runs and gpu_check.json in {out}")
     summary = {
@@ -409,7 +464,7 @@ def main() -> int:
         "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
     }
     (out / "gpu_check.json").write_text(json.dumps(summary, indent=2, default=str))
-    return 0 if ok and no_sync else 1
+    return 0 if verdict == "PASS" else 1
 
 
 if __name__ == "__main__":

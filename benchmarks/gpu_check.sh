@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-GPU check of motion-rvq, sized for under 10 minutes on one H100: the environment, throughput
-# of the seed model in bf16-mixed and fp32 (and compiled, with time left), and bf16-mixed vs fp32
+# of the seed model in bf16-mixed and fp32 (and compiled, with time left) with the host syncs of
+# the Lightning loop counted (FAIL past the scalars' one read per log interval), and bf16-mixed vs fp32
 # quality on data=demo through the real motion-rvq-train (PASS within 2% of fp32's val/mpjpe_mm),
 # and the bare training step, eager and compiled, bf16 and fp32, under
 # torch.cuda.set_sync_debug_mode("error") (FAIL at any host synchronisation).
