@@ -71,3 +71,28 @@ def all_gather_rows(x: Tensor) -> Tensor:
     parts = [torch.empty_like(padded) for _ in range(size)]
     dist.all_gather(parts, padded)
     return torch.cat([p[:c] for p, c in zip(parts, counts, strict=True)])
+
+
+class AgreedLater:
+    """A host flag OR-ed over the ranks, to be read one step later without waiting for the work
+    queued since: the all-reduce on the device and the copy of its result to host memory are
+    queued now, and `read()` waits for those alone (on a GPU, an event recorded after the copy;
+    a `.item()` of the device tensor would wait for everything queued after it too). Every rank
+    reads the same value, so every rank takes the same decision at the same step."""
+
+    def __init__(self, value: bool, device: torch.device) -> None:
+        flag = torch.full((1,), float(value), device=device)
+        if world_size() > 1:
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        cuda = flag.device.type == "cuda"
+        self._host = torch.empty(1, pin_memory=cuda)
+        self._host.copy_(flag, non_blocking=cuda)
+        self._done = None
+        if cuda:
+            self._done = torch.cuda.Event()
+            self._done.record()
+
+    def read(self) -> bool:
+        if self._done is not None:
+            self._done.synchronize()
+        return bool(self._host[0] > 0)  # host memory: no device read

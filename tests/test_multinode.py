@@ -366,9 +366,11 @@ def test_a_hung_rank_fails_the_run_after_ddp_timeout_s(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_to_one_rank_stops_both_at_the_same_step_with_one_checkpoint(tmp_path):
-    """SLURM's preemption notice, here to rank 1 alone after its step 3: the ranks agree on the
-    stop in the next step (4), write last.ckpt once, and both exit 0."""
-    stopped = run_nodes(tmp_path, tmp_path / "run", signal_rank=1, signal_step=3, signal_name="SIGTERM")
+    """SLURM's preemption notice, here to rank 1 alone after its step 2: the ranks agree on the
+    stop in the next step (3) and read that agreement one step later (4: the host never waits
+    for the device's queue for it), write last.ckpt once (before the periodic one at 5), and
+    both exit 0."""
+    stopped = run_nodes(tmp_path, tmp_path / "run", signal_rank=1, signal_step=2, signal_name="SIGTERM")
     print(f"\nSIGTERM to one rank: both nodes ended in {stopped.took:.1f} s")
     assert stopped.returncodes == [0, 0], "\n".join(log[-3000:] for log in stopped.logs)
     assert [stopped.rank_state(rank)["step"] for rank in (0, 1)] == [4, 4]

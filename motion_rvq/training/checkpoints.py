@@ -29,7 +29,7 @@ import torch.distributed as dist
 from lightning.fabric.utilities.types import _PATH
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from motion_rvq import disk_full
+from motion_rvq import disk_full, distributed
 from motion_rvq.atomic import atomic_write
 from motion_rvq.disk_full import NoSpaceLeft, checkpoint_bytes, is_disk_full
 
@@ -328,8 +328,9 @@ class LastCheckpoint(L.Callback):
     SIGTERM (what SLURM sends before preemption or at the time limit): the handler only notes
     it; at the end of the batch that is running (after the rest of a running validation), the
     checkpoint is written and `Preempted` is raised, which the entry point turns into a clean
-    exit. Under DDP the ranks agree on it each step (one all-reduce of a flag), so they stop at
-    the same step. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
+    exit. Under DDP the ranks agree on it each step (one all-reduce of a flag, read one step
+    later so that the host never waits for the device), so they stop at the same step, the one
+    after the next. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
     replaced for the duration of training.
     """
 
@@ -340,8 +341,10 @@ class LastCheckpoint(L.Callback):
         self.sigterm = False
         self.stopped_at: int | None = None
         self._old_handler: Any = None
+        self._agreed: distributed.AgreedLater | None = None  # DDP: the ranks' flags, one step old
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._agreed = None
         if threading.current_thread() is threading.main_thread():
             self._old_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
 
@@ -362,11 +365,14 @@ class LastCheckpoint(L.Callback):
         self._restore_handler()
 
     def _stop_requested(self, trainer: L.Trainer) -> bool:
-        if trainer.world_size > 1 and dist.is_available() and dist.is_initialized():
-            flag = torch.tensor([float(self.sigterm)], device=trainer.strategy.root_device)
-            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            return bool(flag.item())
-        return self.sigterm
+        """Whether to stop at this step. Under DDP the ranks' flags of the step before, agreed
+        with no wait for the device's queue (`distributed.AgreedLater`): a read of this step's
+        would hold the host until the device has done all the work queued so far, every step."""
+        if not (trainer.world_size > 1 and dist.is_available() and dist.is_initialized()):
+            return self.sigterm
+        stop = self._agreed is not None and self._agreed.read()
+        self._agreed = distributed.AgreedLater(self.sigterm, trainer.strategy.root_device)
+        return stop
 
     def on_train_batch_end(
         self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
