@@ -413,3 +413,30 @@ def test_a_checkpoint_writes_the_step_scalars_before_it(tmp_path, compose):
         trainer.fit(module, datamodule=instantiate(cfg.data, _convert_="all"))
     steps = [s for s, _ in read_tensorboard(tmp_path / "tb")["scalars"]["train/loss"]]
     assert steps == [0, 1, 2, 3]
+
+
+def test_the_tqdm_bar_shows_the_training_loss(tmp_path, compose, capfd):
+    """callbacks.progress_bar=tqdm: the loss is not logged with prog_bar=True (Lightning would read
+    it back at every step), so the bar takes it from callback_metrics when it redraws."""
+    import lightning as L
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from motion_rvq.training.logging import make_progress_bar
+    from motion_rvq.training.module import RVQVAEModule
+
+    cfg = compose("train", *SMOKE, outside_run=True)
+    bar = make_progress_bar("tqdm")
+    trainer = L.Trainer(
+        max_steps=3,
+        logger=False,
+        callbacks=[bar],
+        enable_checkpointing=False,
+        enable_model_summary=False,
+        limit_val_batches=0,
+    )
+    module = RVQVAEModule(model=OmegaConf.to_container(cfg.model, resolve=True))
+    trainer.fit(module, datamodule=instantiate(cfg.data, _convert_="all"))
+    shown = bar.get_metrics(trainer, module)
+    assert shown["loss"] == f"{float(trainer.callback_metrics['train/loss']):.4f}"
+    assert re.search(r"loss=\d+\.\d{4}", capfd.readouterr().out)  # Lightning's tqdm writes to stdout

@@ -11,4 +11,4 @@ deterministic: false
 benchmark: true
 max_steps: 20000
 val_check_interval: 1000
-log_every_n_steps: 50          # every step's scalars still reach TensorBoard: read back 50 steps at a time
+log_every_n_steps: 50          # every step's scalars still reach TensorBoard, and the non-finite-loss flags are checked: read back 50 steps at a time
