@@ -24,8 +24,6 @@ from torch import Tensor
 
 from motion_rvq import distributed
 
-TERMS = ("loss", "rec", "global", "vel", "commit")
-
 
 class NonFiniteLossError(RuntimeError):
     """The training loss became NaN or Inf."""
@@ -41,7 +39,7 @@ def skips_on_device(optimizer: Any) -> bool:
 
 def nonfinite_error(step: int, parts: dict[str, Tensor]) -> NonFiniteLossError:
     """The error for step `step`, naming its non-finite terms (a host read: only when failing)."""
-    values = {k: float(parts[k]) for k in TERMS if k in parts}
+    values = {k: float(v) for k, v in parts.items()}
     bad = {k: v for k, v in values.items() if not math.isfinite(v)}
     where = ", ".join(f"{k}={v}" for k, v in bad.items()) if bad else "on another rank"
     return NonFiniteLossError(
