@@ -156,16 +156,17 @@ class LoopSyncs(L.Callback):
             warnings.simplefilter("always")
             torch.cuda.set_sync_debug_mode("warn")
         elif step == self.stop and self._catching is not None:
-            torch.cuda.set_sync_debug_mode(0)
-            self._catching.__exit__(None, None, None)
-            self._catching = None
+            self._finish()
             self.count = sum("synchroniz" in str(w.message) for w in self._seen)
 
     def on_exception(self, trainer, pl_module, exception) -> None:
         if self._catching is not None:
-            torch.cuda.set_sync_debug_mode(0)
-            self._catching.__exit__(None, None, None)
-            self._catching = None
+            self._finish()
+
+    def _finish(self) -> None:
+        torch.cuda.set_sync_debug_mode(0)
+        self._catching.__exit__(None, None, None)
+        self._catching = None
 
 
 def compile_every_depth(trainer: L.Trainer, module: L.LightningModule, batch: dict) -> None:
@@ -213,6 +214,7 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
     model = {"input_dim": 263, "output_dim": 263, "compile": compile_backend or False}  # the seed model
     module = RVQVAEModule(model=model, feature_dim=263, mean=dm.mean, std=dm.std)
     timer = StepTimer(args.warmup, args.device)
+    every = gpu_log_every_n_steps()  # as trainer=gpu: every step's scalars, read back in groups
     stop = args.warmup + args.bench_steps - 1  # before the timer's synchronize at the last step
     syncs = LoopSyncs(args.warmup, stop) if args.device == "cuda" and stop > args.warmup else None
     name = f"{precision}_{compile_backend or 'eager'}"
@@ -224,7 +226,7 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
         max_steps=args.warmup + args.bench_steps,
         logger=logger,
         callbacks=[timer] + ([syncs] if syncs else []),
-        log_every_n_steps=gpu_log_every_n_steps(),  # as trainer=gpu: every step's scalars, read back in groups
+        log_every_n_steps=every,
         limit_val_batches=0,
         num_sanity_val_steps=0,
         enable_checkpointing=False,
@@ -240,7 +242,6 @@ def throughput_run(args: argparse.Namespace, precision: str, compile_backend: st
     steps_per_s = args.bench_steps / seconds
     peak = torch.cuda.max_memory_allocated() / 2**30 if args.device == "cuda" else float("nan")
     counted = stop - args.warmup
-    every = gpu_log_every_n_steps()
     # the scalars' reads: the module's flush runs after the callbacks' hooks of the same step
     expected = len([s for s in range(args.warmup, stop) if s % every == 0])
     return {
