@@ -5,7 +5,9 @@ from __future__ import annotations
 import glob
 import json
 from pathlib import Path
+from typing import ClassVar
 
+import lightning as L
 import pytest
 import torch
 from shared_runs import SMOKE_RUN, copy_run
@@ -220,6 +222,59 @@ def test_a_non_finite_loss_stops_training_naming_the_step_and_term(train, log_ev
     ckpt = state(run)  # the last good checkpoint loads
     assert ckpt["global_step"] == 1  # the model after step 0's update: none later was written
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+
+
+class PoisonedBatch(L.Callback):
+    """Through cfg.callbacks.extra: turns the motion of step `STEP`'s batch into NaN and keeps, in
+    `seen`, the parameters and AdamW's state before that step and after it."""
+
+    STEP = 3
+    seen: ClassVar[dict[str, dict]] = {}
+
+    @staticmethod
+    def snapshot(trainer, module) -> dict:
+        optimizer = trainer.optimizers[0]
+        return {
+            "params": [p.detach().clone() for p in module.parameters()],
+            "moments": [{k: v.clone() for k, v in optimizer.state[p].items()} for p in module.parameters()],
+        }
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == self.STEP:
+            self.seen["before"] = self.snapshot(trainer, pl_module)
+            batch["motion"].fill_(float("nan"))
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if trainer.global_step == self.STEP + 1:  # the poisoned step is done
+            self.seen["after"] = self.snapshot(trainer, pl_module)
+
+
+def test_in_a_real_fit_a_non_finite_step_leaves_the_weights_and_optimizer_state_untouched(
+    tmp_path, compose, tiny_training
+):
+    """Through Lightning's loop, not only the optimizer alone: the flag reaches the fused AdamW
+    that Lightning steps, which skips the update on the device; the check, at the next scalars'
+    read, names the step and stops the run."""
+    from omegaconf import OmegaConf
+
+    from motion_rvq.training.fit import run_training
+    from motion_rvq.training.guard import NonFiniteLossError
+
+    cfg = compose(
+        "train", *tiny_training, "trainer.max_steps=20", "trainer.log_every_n_steps=5",
+        "trainer.val_check_interval=1000", outside_run=True,
+    )  # fmt: skip
+    OmegaConf.set_struct(cfg, False)
+    cfg.callbacks.extra = [{"_target_": f"{__name__}.PoisonedBatch"}]
+    PoisonedBatch.seen = seen = {}
+    with pytest.raises(NonFiniteLossError, match=f"not finite at step {PoisonedBatch.STEP}: loss=nan"):
+        run_training(cfg, tmp_path)
+    before, after = seen["before"], seen["after"]
+    assert all(torch.isfinite(p).all() for p in after["params"])
+    for p, q in zip(before["params"], after["params"], strict=True):
+        assert torch.equal(p, q)  # the update skipped, on the device
+    for m, n in zip(before["moments"], after["moments"], strict=True):
+        assert m.keys() == n.keys() and all(torch.equal(m[k], n[k]) for k in m)
 
 
 def test_the_fused_adamw_skips_a_non_finite_step_on_the_device_and_the_check_names_it():
