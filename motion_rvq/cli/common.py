@@ -12,7 +12,9 @@ from omegaconf import DictConfig
 import motion_rvq.config.schema  # noqa: F401  (registers the structured configs that conf/ extends)
 from motion_rvq.protocol import EvalConfigError
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+_PACKAGED_CONF = Path(__file__).resolve().parents[1] / "conf"  # an installed wheel's (pyproject.toml)
+# else a checkout's or an editable install's conf/, beside the package
+CONFIG_DIR = str(_PACKAGED_CONF if _PACKAGED_CONF.is_dir() else Path(__file__).resolve().parents[2] / "conf")
 
 
 def require(cfg: DictConfig, key: str, example: str, command: str) -> str:
