@@ -1,31 +1,39 @@
 """One-GPU check of motion-rvq: environment, throughput, and bf16-mixed against fp32.
 
-Sized to finish in under 10 minutes on one H100 with the defaults (estimated, not yet timed on one):
+Sized to finish in under 10 minutes on one H100 with the defaults (estimated, not yet timed on one).
+The stages run cheapest first, each printing its lines as they are measured and rewriting
+gpu_check.json in `--out`, so that a run cut short still leaves what it measured; the compiled
+lines come last, and none starts once 60% of `--budget-s` has passed:
 
 1. The environment: GPU, driver-visible memory, torch / CUDA / cuDNN / Lightning versions.
-2. Quality (PASS / FAIL): the real `motion-rvq-train trainer=gpu` on the default data (data=demo,
-   built from pybullet's mocap clips on first use) for `--steps` steps with the same seed and a
-   cosine learning-rate decay to 0 (the final models are settled ones, not points of a noisy
-   trajectory), once with trainer.precision=32-true and once with bf16-mixed; bf16's final
-   val/mpjpe_mm (metrics.json) must lie within `--tolerance` (2%) of fp32's.
+2. The bare step (forward with quantization dropout, loss, backward, AdamW; no Lightning loop,
+   whose logging reads values back) on a device-resident padded batch, eager, bf16-mixed and
+   fp32, under `torch.cuda.set_sync_debug_mode("error")`: steps/s, and FAIL at any host
+   synchronisation.
 3. Throughput: a real Lightning fit of the seed model (the default model config) on batches of
    `--batch` x `--frames`-frame windows (256 x 64, as MoMask trains its tokenizer) of synthetic
    motion, TensorBoard logging every step (read back as trainer=gpu does), in bf16-mixed and in
-   fp32 (and, with time left, in bf16-mixed with model.compile on); steps/s and frames/s over `--bench-steps` steps after
-   `--warmup` warm-up steps (data loading in `--workers` processes included); and the host
-   synchronisations in the loop over those steps (`set_sync_debug_mode("warn")`, Lightning's code
-   included): FAIL at more than the scalars' one read per log_every_n_steps steps, give or take one.
-4. The bare step (forward with quantization dropout, loss, backward, AdamW; no Lightning loop,
-   whose logging reads values back) on a device-resident padded batch, eager and compiled
-   (model.compile's whole-step graph, one per dropout depth), bf16-mixed and fp32, under
-   `torch.cuda.set_sync_debug_mode("error")`: steps/s, and FAIL at any host synchronisation.
+   fp32; steps/s and frames/s over `--bench-steps` steps after `--warmup` warm-up steps (data
+   loading in `--workers` processes included); and the host synchronisations in the loop over
+   those steps (`set_sync_debug_mode("warn")`, Lightning's code included): FAIL at more than the
+   scalars' one read per log_every_n_steps steps, give or take one.
+4. Quality (PASS / FAIL): the real `motion-rvq-train trainer=gpu` on the default data (data=demo,
+   built from pybullet's mocap clips on first use; the overrides after the options go to it, such
+   as `+data.builder_kwargs.motions_dir=DIR/motions` for benchmarks/offline_bundle.sh's clips)
+   for `--steps` steps with the same seed and a cosine learning-rate decay to 0 (the final models
+   are settled ones, not points of a noisy trajectory), once with trainer.precision=32-true and
+   once with bf16-mixed; bf16's final val/mpjpe_mm (metrics.json) must lie within `--tolerance`
+   (2%) of fp32's.
+5. Unless `--no-compile`: the bare step compiled (model.compile's whole-step graph, one per
+   dropout depth) in both precisions, under the same sync check, and the bf16-mixed throughput
+   fit with model.compile on.
 
     benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR]
     python benchmarks/gpu_check.py --device cpu --steps 2 --batch 4 --bench-steps 2 --warmup 1 \
         --motions 64 --workers 0 --compile-backend eager   # a smoke run of every code path, no GPU
 
 Exit status: 0 PASS, 1 FAIL (a training failed, bf16 off by more than the tolerance, or a host
-synchronisation in the bare step), 2 no CUDA device.
+synchronisation in the bare step or past the scalars' in the loop), 2 no CUDA device.
 """
 
 from __future__ import annotations
@@ -46,6 +54,8 @@ from pathlib import Path
 
 import lightning as L
 import torch
+
+from motion_rvq.atomic import save_text_atomic
 
 ROOT = Path(__file__).resolve().parent.parent
 PRECISIONS = ("32-true", "bf16-mixed")
@@ -348,10 +358,10 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=10, help="throughput: steps left out of the timing")
     parser.add_argument("--bench-steps", type=int, default=60, help="throughput: timed steps")
     parser.add_argument("--sync-steps", type=int, default=30, help="bare steps under the sync check")
-    parser.add_argument("--compile-backend", default="inductor", help="the extra compiled throughput line")
-    parser.add_argument("--no-compile", action="store_true", help="skip the compiled throughput line")
+    parser.add_argument("--compile-backend", default="inductor", help="the compiled lines' backend")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled lines (bare step, throughput)")
     parser.add_argument(
-        "--budget-s", type=float, default=540, help="skip the compiled line past 60%% of this"
+        "--budget-s", type=float, default=540, help="start no compiled line past 60%% of this"
     )
     parser.add_argument("--out", type=Path, help="where runs and gpu_check.json go (default: a temp dir)")
     parser.add_argument("override", nargs="*", help="more motion-rvq-train overrides for the quality runs")
@@ -372,80 +382,111 @@ def main() -> int:
     out = (args.out or Path(tempfile.mkdtemp(prefix="gpu_check_"))).resolve()
     out.mkdir(parents=True, exist_ok=True)
     data_dir = Path(os.environ.get("MOTION_RVQ_DATA_DIR", out / "data"))
-
     env = environment(args.device)
+    summary: dict = {
+        "environment": env,
+        "bare_step": [],
+        "throughput": [],
+        "throughput_note": None,
+        "quality": [],
+        "relative_difference": None,
+        "verdict": "incomplete",
+        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+    }
+
+    def save() -> None:  # after every stage: a run cut short still leaves what it measured
+        save_text_atomic(out / "gpu_check.json", json.dumps(summary, indent=2, default=str))
+
+    def compile_time_left() -> bool:
+        spent = time.perf_counter() - start
+        if spent <= 0.6 * args.budget_s:
+            return True
+        summary["throughput_note"] = (
+            f"compiled lines skipped: {spent:.0f} s spent of a {args.budget_s:.0f} s budget"
+        )
+        return False
+
     print("environment: " + ", ".join(f"{k} {v}" for k, v in env.items()), flush=True)
+    print(f"the cheap checks first, each line as it is measured; compiled ones last, within "
+          f"60% of a {args.budget_s:.0f} s budget; {out / 'gpu_check.json'} after each", flush=True)  # fmt: skip
+
+    def bare(precision: str, backend: str | None) -> None:
+        try:
+            b = bare_step_run(args, precision, backend)
+        except Exception as e:  # a compile failure is reported, the check goes on
+            b = {"precision": precision, "compile": backend or "off", "steps_per_s": float("nan"),
+                 "sync": f"failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"}  # fmt: skip
+        summary["bare_step"].append(b)
+        print(f"{'bare step':<12} {bare_line(b)}", flush=True)
+        save()
+
+    def throughput(precision: str, backend: str | None) -> None:
+        try:
+            t = throughput_run(args, precision, backend, out / "throughput")
+        except Exception as e:
+            if backend is None:
+                raise
+            summary["throughput_note"] = (
+                f"compiled line failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"
+            )
+            save()
+            return
+        summary["throughput"].append(t)
+        print(f"{'throughput':<12} {throughput_line(t)}", flush=True)
+        save()
+
+    print(f"bare step: seed model, padded batch {args.batch} x {args.frames} frames, {args.sync_steps} steps "
+          "under set_sync_debug_mode('error')", flush=True)  # fmt: skip
+    for precision in PRECISIONS:
+        bare(precision, None)
+    print(f"throughput: seed model, batch {args.batch} x {args.frames} frames, {args.bench_steps} steps "
+          f"after {args.warmup} warm-up", flush=True)  # fmt: skip
+    for precision in ("bf16-mixed", "32-true"):
+        throughput(precision, None)
 
     print(
         f"quality: motion-rvq-train trainer=gpu, data=demo, {args.steps} steps (cosine lr), seed {args.seed}",
         flush=True,
     )
-    quality = [quality_run(args, p, out, data_dir) for p in PRECISIONS]
-    by = {q["precision"]: q for q in quality}
-    ok = all(q.get("status") == "completed" and isinstance(q.get("val/mpjpe_mm"), float) for q in quality)
+    for precision in PRECISIONS:
+        q = quality_run(args, precision, out, data_dir)
+        summary["quality"].append(q)
+        print(f"{'quality':<12} {quality_line(q)}", flush=True)
+        save()
+    by = {q["precision"]: q for q in summary["quality"]}
+    ok = all(q.get("status") == "completed" and isinstance(q.get("val/mpjpe_mm"), float) for q in by.values())
     rel = None
     if ok:
         ref, bf16 = by["32-true"]["val/mpjpe_mm"], by["bf16-mixed"]["val/mpjpe_mm"]
         rel = (bf16 - ref) / ref
         ok = abs(rel) <= args.tolerance
+    summary["relative_difference"] = rel
 
-    print(f"bare step: seed model, padded batch {args.batch} x {args.frames} frames, {args.sync_steps} steps "
-          "under set_sync_debug_mode('error')", flush=True)  # fmt: skip
-    bare = []
-    for precision in PRECISIONS:
-        for backend in [None] + ([] if args.no_compile else [args.compile_backend]):
-            try:
-                bare.append(bare_step_run(args, precision, backend))
-            except Exception as e:  # a compile failure is reported, the check goes on
-                bare.append({"precision": precision, "compile": backend or "off", "steps_per_s": float("nan"),
-                             "sync": f"failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"})  # fmt: skip
-    no_sync = all(b["sync"] in ("none", "n/a (cpu)") for b in bare)
-
-    print(f"throughput: seed model, batch {args.batch} x {args.frames} frames, {args.bench_steps} steps "
-          f"after {args.warmup} warm-up", flush=True)  # fmt: skip
-    runs = [("bf16-mixed", None), ("32-true", None)]
-    throughput = []
-    for precision, backend in runs:
-        throughput.append(throughput_run(args, precision, backend, out / "throughput"))
-    skipped = None
     if not args.no_compile:
-        if time.perf_counter() - start > 0.6 * args.budget_s:
-            skipped = f"compiled line skipped: {time.perf_counter() - start:.0f} s spent of a {args.budget_s:.0f} s budget"
-        else:
-            try:
-                throughput.append(
-                    throughput_run(args, "bf16-mixed", args.compile_backend, out / "throughput")
-                )
-            except Exception as e:  # an optional line: report, never fail the check for it
-                skipped = f"compiled line failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"
+        for precision in PRECISIONS:
+            if compile_time_left():
+                bare(precision, args.compile_backend)
+        if compile_time_left():
+            throughput("bf16-mixed", args.compile_backend)
 
+    no_sync = all(b["sync"] in ("none", "n/a (cpu)") for b in summary["bare_step"])
+    loop_ok = all(loop_syncs_ok(t) for t in summary["throughput"])
     print()
     print(
         f"motion-rvq gpu_check on {env['device']} (torch {env['torch']}, CUDA {env['cuda']}, cuDNN {env['cudnn']})"
     )
-    print(
-        f"{'throughput':<12} {'precision':<11} {'compile':<9} {'steps/s':>8} {'frames/s':>11} {'peak GiB':>9}"
-        "  loop host syncs"
-    )
-    for t in throughput:
-        shown = "n/a (cpu)" if t.get("loop_syncs") is None else (
-            f"{t['loop_syncs']} in {t['loop_sync_steps']} steps (the scalars' reads: {t['loop_syncs_expected']})"
-        )  # fmt: skip
-        print(
-            f"{'':<12} {t['precision']:<11} {t['compile']:<9} {t['steps_per_s']:>8.2f} "
-            f"{t['frames_per_s']:>11,.0f} {t['peak_gib']:>9.2f}  {shown}"
-        )
-    loop_ok = all(loop_syncs_ok(t) for t in throughput)
-    if skipped:
-        print(f"{'':<12} ({skipped})")
+    print(f"{'throughput':<12} {'precision':<11} {'compile':<9} {'steps/s':>8} {'frames/s':>11} {'peak GiB':>9}"
+          "  loop host syncs")  # fmt: skip
+    for t in summary["throughput"]:
+        print(f"{'':<12} {throughput_line(t)}")
+    if summary["throughput_note"]:
+        print(f"{'':<12} ({summary['throughput_note']})")
     print(f"{'bare step':<12} {'precision':<11} {'compile':<9} {'steps/s':>8}  host syncs")
-    for b in bare:
-        print(f"{'':<12} {b['precision']:<11} {b['compile']:<9} {b['steps_per_s']:>8.2f}  {b['sync']}")
+    for b in summary["bare_step"]:
+        print(f"{'':<12} {bare_line(b)}")
     print(f"{'quality':<12} {'precision':<11} {'status':<9} {'mpjpe mm':>8} {'wall s':>11}")
-    for q in quality:
-        mpjpe = q.get("val/mpjpe_mm")
-        shown = f"{mpjpe:.2f}" if isinstance(mpjpe, float) else "n/a"
-        print(f"{'':<12} {q['precision']:<11} {q.get('status', '?'):<9} {shown:>8} {q['wall_s']:>11.0f}")
+    for q in summary["quality"]:
+        print(f"{'':<12} {quality_line(q)}")
     verdict = "PASS" if ok and no_sync and loop_ok else "FAIL"
     diff = f"{rel:+.2%}" if rel is not None else "n/a"
     print(
@@ -454,18 +495,29 @@ def main() -> int:
         f"in the Lightning loop: {'the scalars reads only' if loop_ok else 'MORE'}"
     )
     print(f"total {time.perf_counter() - start:.0f} s; runs and gpu_check.json in {out}")
-    summary = {
-        "environment": env,
-        "throughput": throughput,
-        "throughput_note": skipped,
-        "bare_step": bare,
-        "quality": quality,
-        "relative_difference": rel,
-        "verdict": verdict,
-        "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
-    }
-    (out / "gpu_check.json").write_text(json.dumps(summary, indent=2, default=str))
+    summary["verdict"] = verdict
+    save()
     return 0 if verdict == "PASS" else 1
+
+
+def throughput_line(t: dict) -> str:
+    shown = "n/a (cpu)" if t.get("loop_syncs") is None else (
+        f"{t['loop_syncs']} in {t['loop_sync_steps']} steps (the scalars' reads: {t['loop_syncs_expected']})"
+    )  # fmt: skip
+    return (
+        f"{t['precision']:<11} {t['compile']:<9} {t['steps_per_s']:>8.2f} "
+        f"{t['frames_per_s']:>11,.0f} {t['peak_gib']:>9.2f}  {shown}"
+    )
+
+
+def bare_line(b: dict) -> str:
+    return f"{b['precision']:<11} {b['compile']:<9} {b['steps_per_s']:>8.2f}  {b['sync']}"
+
+
+def quality_line(q: dict) -> str:
+    mpjpe = q.get("val/mpjpe_mm")
+    shown = f"{mpjpe:.2f}" if isinstance(mpjpe, float) else "n/a"
+    return f"{q['precision']:<11} {q.get('status', '?'):<9} {shown:>8} {q['wall_s']:>11.0f}"
 
 
 if __name__ == "__main__":
