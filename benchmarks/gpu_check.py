@@ -25,8 +25,8 @@ lines come last, and none starts once 60% of `--budget-s` has passed:
    once with bf16-mixed; bf16's final val/mpjpe_mm (metrics.json) must lie within `--tolerance`
    (2%) of fp32's.
 5. Unless `--no-compile`: the bare step compiled (model.compile's whole-step graph, one per
-   dropout depth) in both precisions, under the same sync check, and the bf16-mixed throughput
-   fit with model.compile on.
+   dropout depth, each compiled before the checked steps) in both precisions, under the same
+   sync check, and the bf16-mixed throughput fit with model.compile on.
 
     benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR]
     python benchmarks/gpu_check.py --device cpu --steps 2 --batch 4 --bench-steps 2 --warmup 1 \
@@ -293,8 +293,9 @@ def bare_step_run(args: argparse.Namespace, precision: str, compile_backend: str
     mask = torch.arange(args.frames, device=device)[None, :] < lengths[:, None]
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16-mixed")
 
-    def step(fn) -> None:
-        depth = module.model.quantizer.draw_num_active()  # the host's draw, before the step
+    def step(fn, depth: int | None = None) -> None:
+        if depth is None:
+            depth = module.model.quantizer.draw_num_active()  # the host's draw, before the step
         with autocast:
             total = fn(motion, mask, depth)[1]
         total.backward()
@@ -303,7 +304,10 @@ def bare_step_run(args: argparse.Namespace, precision: str, compile_backend: str
 
     step(module._model_step)  # the codebooks' initialisation: a host decision, once, eager
     fn = module._step_function()
-    for _ in range(args.warmup):  # compiles (one graph per dropout depth) and warms up
+    if compile_backend:  # every dropout depth's graph compiled before the checked, timed steps
+        for depth in range(1, module.model.num_quantizers + 1):
+            step(fn, depth)
+    for _ in range(args.warmup):
         step(fn)
     sync = "n/a (cpu)"
     if device.type == "cuda":
@@ -359,7 +363,9 @@ def main() -> int:
     parser.add_argument("--bench-steps", type=int, default=60, help="throughput: timed steps")
     parser.add_argument("--sync-steps", type=int, default=30, help="bare steps under the sync check")
     parser.add_argument("--compile-backend", default="inductor", help="the compiled lines' backend")
-    parser.add_argument("--no-compile", action="store_true", help="skip the compiled lines (bare step, throughput)")
+    parser.add_argument(
+        "--no-compile", action="store_true", help="skip the compiled lines (bare step, throughput)"
+    )
     parser.add_argument(
         "--budget-s", type=float, default=540, help="start no compiled line past 60%% of this"
     )
