@@ -1,7 +1,8 @@
 # One GPU. precision: bf16-mixed (default here: convolutions in bfloat16 under autocast; the
 # quantizer, its codebooks and EMA statistics, the BatchNorm statistics, the losses and the
 # metrics stay float32), or 32-true for full float32 (trainer=gpu trainer.precision=32-true).
-# model.compile=true compiles encoder and decoder (torch.compile, inductor) on top of either.
+# model.compile=true compiles the whole step on top of either (torch.compile, inductor, fullgraph:
+# the quantizer included, one graph per quantization-dropout depth and one for validation).
 defaults:
   - default
 accelerator: gpu
