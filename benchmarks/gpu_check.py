@@ -429,14 +429,16 @@ def main() -> int:
     def throughput(precision: str, backend: str | None) -> None:
         try:
             t = throughput_run(args, precision, backend, out / "throughput")
-        except Exception as e:
+        except Exception as e:  # reported; an eager fit's failure fails the check, a compiled one's not
+            why = f"{type(e).__name__}: {' '.join(str(e).split())[:200]}"
             if backend is None:
-                raise
-            summary["throughput_note"] = (
-                f"compiled line failed: {type(e).__name__}: {' '.join(str(e).split())[:200]}"
-            )
-            save()
-            return
+                t = {"precision": precision, "compile": "off", "steps_per_s": float("nan"),
+                     "frames_per_s": float("nan"), "peak_gib": float("nan"), "loop_syncs": None,
+                     "error": why}  # fmt: skip
+            else:
+                summary["throughput_note"] = f"compiled line failed: {why}"
+                save()
+                return
         summary["throughput"].append(t)
         print(f"{'throughput':<12} {throughput_line(t)}", flush=True)
         save()
@@ -476,7 +478,7 @@ def main() -> int:
             throughput("bf16-mixed", args.compile_backend)
 
     no_sync = all(b["sync"] in ("none", "n/a (cpu)") for b in summary["bare_step"])
-    loop_ok = all(loop_syncs_ok(t) for t in summary["throughput"])
+    loop_ok = all(loop_syncs_ok(t) and "error" not in t for t in summary["throughput"])
     print()
     print(
         f"motion-rvq gpu_check on {env['device']} (torch {env['torch']}, CUDA {env['cuda']}, cuDNN {env['cudnn']})"
@@ -498,7 +500,7 @@ def main() -> int:
     print(
         f"{verdict}: bf16-mixed val/mpjpe_mm vs fp32 {diff} (limit +-{args.tolerance:.0%}), {args.steps} steps; "
         f"host synchronisation in the bare step: {'none' if no_sync else 'FOUND'}; "
-        f"in the Lightning loop: {'the scalars reads only' if loop_ok else 'MORE'}"
+        f"in the Lightning loop: {'the scalars reads only' if loop_ok else 'MORE, or a fit failed'}"
     )
     print(f"total {time.perf_counter() - start:.0f} s; runs and gpu_check.json in {out}")
     summary["verdict"] = verdict
@@ -507,6 +509,8 @@ def main() -> int:
 
 
 def throughput_line(t: dict) -> str:
+    if "error" in t:
+        return f"{t['precision']:<11} {t['compile']:<9} failed: {t['error']}"
     shown = "n/a (cpu)" if t.get("loop_syncs") is None else (
         f"{t['loop_syncs']} in {t['loop_sync_steps']} steps (the scalars' reads: {t['loop_syncs_expected']})"
     )  # fmt: skip
