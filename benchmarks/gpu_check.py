@@ -30,7 +30,7 @@ lines come last, and none starts once 60% of `--budget-s` has passed:
 
     benchmarks/gpu_check.sh [--steps 2000] [--bench-steps 60] [--no-compile] [--out DIR]
     python benchmarks/gpu_check.py --device cpu --steps 2 --batch 4 --bench-steps 2 --warmup 1 \
-        --motions 64 --workers 0 --compile-backend eager   # a smoke run of every code path, no GPU
+        --motions 64 --workers 0 --sync-steps 2 --compile-backend eager   # every code path, no GPU
 
 Exit status: 0 PASS, 1 FAIL (a training failed, bf16 off by more than the tolerance, or a host
 synchronisation in the bare step or past the scalars' in the loop), 2 no CUDA device.

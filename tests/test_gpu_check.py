@@ -14,7 +14,7 @@ import torch
 
 SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "gpu_check.py"
 SMOKE = ["--device", "cpu", "--steps", "2", "--batch", "4", "--bench-steps", "2", "--warmup", "1",
-         "--motions", "64", "--workers", "0", "--compile-backend", "eager"]  # fmt: skip
+         "--motions", "64", "--workers", "0", "--sync-steps", "2", "--compile-backend", "eager"]  # fmt: skip
 
 
 def test_the_smoke_run_passes_through_every_stage_and_writes_its_summary(tmp_path):
