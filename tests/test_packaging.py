@@ -23,7 +23,11 @@ def test_the_package_list_is_every_package_and_the_configs():
     found = find_namespace_packages(
         where=str(REPO), include=["motion_rvq*", "datamodules*", "hydra_plugins*"]
     )
-    assert sorted(listed) == sorted([*found, "motion_rvq.conf"])
+    wanted = {*found, "motion_rvq.conf"}
+    assert set(listed) == wanted, (
+        f"pyproject.toml's [tool.setuptools] packages: add {sorted(wanted - set(listed))}, "
+        f"remove {sorted(set(listed) - wanted)}"
+    )
 
 
 @pytest.fixture(scope="module")
