@@ -37,7 +37,16 @@ EOF
 )
 # shellcheck disable=SC2086
 "$PY" -m pip wheel -q --no-deps -w "$out/wheels" "$root" $pins "$@"
-motions=$("$PY" -c 'import os, pybullet_data; print(os.path.join(pybullet_data.getDataPath(), "data", "motions"))')
+motions=$("$PY" - <<'EOF'
+import os
+try:
+    import pybullet_data
+except ImportError:
+    raise SystemExit("offline_bundle: pybullet is not installed here, and data=demo's clips come from it: "
+                     "install the project first (pip install -e .)")
+print(os.path.join(pybullet_data.getDataPath(), "data", "motions"))
+EOF
+)
 rm -rf "$out/motions"
 cp -r "$motions" "$out/motions"
 cat >"$out/install.sh" <<'EOF'
