@@ -7,7 +7,7 @@ each CPU GEMM engine torch has (torch.mm, oneDNN: motion_rvq/model/cpu_gemm.py),
 machine's GEMM rate (the faster one), and with it the distance-matmul lower bound of a
 quantizer step: 6 x N x 512 x 256 x 2 FLOP.
 
-    python benchmarks/bench_quantizer.py [--threads 2] [--rounds 9] [--json out.json]
+    python benchmarks/bench_quantizer.py [--threads 2] [--rounds 9] [--json out.json] [--profile]
 
 Needs the `bench` extra (pip install -e '.[bench]').
 """
@@ -129,12 +129,39 @@ def method_figures(rounds: int) -> dict[str, float]:
     return {k: v for k, v in interleaved_medians(cases, rounds).items() if "@" not in k}
 
 
+GEMM_OPS = ("aten::mm", "aten::addmm", "mkldnn::_linear_pointwise")  # the distance products
+
+
+def time_split(
+    fn: Callable[[], None], repeats: int = 10, top: int = 8
+) -> tuple[float, list[tuple[str, float]], float]:
+    """Where fn's CPU time goes, per call, from torch's profiler: the distance products' ms, and
+    the `top` other operators by their own ms (the work around the matmuls, what a fast GEMM
+    leaves), and all operators' own ms together."""
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(repeats):
+            fn()
+    own = {e.key: e.self_cpu_time_total / 1e3 / repeats for e in prof.key_averages()}
+    gemm = sum(ms for name, ms in own.items() if name in GEMM_OPS)
+    rest = sorted(((n, ms) for n, ms in own.items() if n not in GEMM_OPS and n.startswith("aten::")),
+                  key=lambda item: -item[1])  # fmt: skip
+    return gemm, rest[:top], sum(own.values())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=9)
     parser.add_argument("--sizes", type=int, nargs="+", default=[512, 4096])
     parser.add_argument("--json", help="also write the figures to this JSON file")
+    parser.add_argument(
+        "--profile",
+        action="store_true",
+        help="also split the 4,096-vector encode's and step's time by operator",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -217,6 +244,22 @@ def main() -> None:
         f"{methods['scores_one_block'] * 1e3:.1f} ms"
     )
     results["methods"] = methods
+    if args.profile:
+        ours = ResidualVectorQuantizer(
+            dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, decay=0.99, quantization_dropout=0.0
+        )
+        x = torch.randn(4096 // STEPS, DIM, STEPS)
+        for _ in range(3):
+            train_step(ours, x)()
+        for case, fn in (("train", train_step(ours, x)), ("encode", None)):
+            if fn is None:
+                ours.eval()
+                fn = encode(ours, x)
+            gemm, rest, total = time_split(fn)
+            print(f"4,096-vector {case} by operator (CPU ms per call, torch's profiler): {total:.1f} in all, "
+                  f"the distance products {gemm:.1f}; the most of the rest: "
+                  + ", ".join(f"{n.removeprefix('aten::')} {ms:.2f}" for n, ms in rest))  # fmt: skip
+            results[f"profile_{case}"] = {"all_ms": total, "gemm_ms": gemm, "others_ms": dict(rest)}
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"torch": torch.__version__, "threads": args.threads, "results": results}, f, indent=2)
