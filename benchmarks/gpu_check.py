@@ -24,7 +24,8 @@ lines come last, and none starts once 60% of `--budget-s` has passed:
    are settled ones, not points of a noisy trajectory), once with trainer.precision=32-true and
    once with bf16-mixed; bf16's final val/mpjpe_mm (metrics.json) must lie within `--tolerance`
    (2%) of fp32's.
-5. Unless `--no-compile`: the bare step compiled (model.compile's whole-step graph, one per
+5. Unless `--no-compile`: the eager checks' verdict ("PASS so far" or "FAIL so far", printed and
+   saved), then the bare step compiled (model.compile's whole-step graph, one per
    dropout depth, each compiled before the checked steps) in both precisions, under the same
    sync check, and the bf16-mixed throughput fit with model.compile on.
 
@@ -470,15 +471,22 @@ def main() -> int:
         ok = abs(rel) <= args.tolerance
     summary["relative_difference"] = rel
 
-    if not args.no_compile:
+    def passed() -> tuple[bool, bool, bool]:
+        no_sync = all(b["sync"] in ("none", "n/a (cpu)") for b in summary["bare_step"])
+        loop_ok = all(loop_syncs_ok(t) and "error" not in t for t in summary["throughput"])
+        return ok and no_sync and loop_ok, no_sync, loop_ok
+
+    if not args.no_compile:  # the eager checks' verdict first, should the compiled lines not finish
+        summary["verdict"] = f"{'PASS' if passed()[0] else 'FAIL'} so far (the compiled lines next)"
+        print(f"verdict of the eager checks: {summary['verdict']}", flush=True)
+        save()
         for precision in PRECISIONS:
             if compile_time_left():
                 bare(precision, args.compile_backend)
         if compile_time_left():
             throughput("bf16-mixed", args.compile_backend)
 
-    no_sync = all(b["sync"] in ("none", "n/a (cpu)") for b in summary["bare_step"])
-    loop_ok = all(loop_syncs_ok(t) and "error" not in t for t in summary["throughput"])
+    _, no_sync, loop_ok = passed()
     print()
     print(
         f"motion-rvq gpu_check on {env['device']} (torch {env['torch']}, CUDA {env['cuda']}, cuDNN {env['cudnn']})"
@@ -495,7 +503,7 @@ def main() -> int:
     print(f"{'quality':<12} {'precision':<11} {'status':<9} {'mpjpe mm':>8} {'wall s':>11}")
     for q in summary["quality"]:
         print(f"{'':<12} {quality_line(q)}")
-    verdict = "PASS" if ok and no_sync and loop_ok else "FAIL"
+    verdict = "PASS" if passed()[0] else "FAIL"
     diff = f"{rel:+.2%}" if rel is not None else "n/a"
     print(
         f"{verdict}: bf16-mixed val/mpjpe_mm vs fp32 {diff} (limit +-{args.tolerance:.0%}), {args.steps} steps; "

@@ -41,6 +41,7 @@ def test_the_smoke_run_passes_through_every_stage_and_writes_its_summary(tmp_pat
     first_bare = next(i for i, line in enumerate(lines) if line.startswith("bare step    32-true"))
     first_quality = next(i for i, line in enumerate(lines) if line.startswith("quality      32-true"))
     assert first_bare < first_quality  # each line as measured, the cheap stages first
+    assert "verdict of the eager checks: PASS so far (the compiled lines next)" in proc.stdout
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a GPU")
