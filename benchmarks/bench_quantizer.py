@@ -47,6 +47,13 @@ def make_peer():
     )
 
 
+def make_ours() -> ResidualVectorQuantizer:
+    """This project's quantizer, as measured: the peer's sizes and decay, no dropout."""
+    return ResidualVectorQuantizer(
+        dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, decay=0.99, quantization_dropout=0.0
+    )
+
+
 def train_step(module: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
     def run() -> None:
         inp = x.clone().requires_grad_(True)
@@ -106,9 +113,7 @@ def method_figures(rounds: int) -> dict[str, float]:
     cases = {
         f"sums_{m}": (lambda m=m: quantizer.add_code_sums_(sums, x, idx, m)) for m in quantizer.SUMS_METHODS
     }
-    rvq = ResidualVectorQuantizer(
-        dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, quantization_dropout=0.0
-    )
+    rvq = make_ours()
     z = torch.randn(4096 // STEPS, DIM, STEPS)
     rvq.train()
     rvq(z)
@@ -169,9 +174,7 @@ def main() -> None:
     gemm = {f"gemm_{k}": fn for k, fn in gemm_cases(4096, DIM, CODES).items()}
     results: dict[str, dict[str, float]] = {}
     for n in args.sizes:
-        ours = ResidualVectorQuantizer(
-            dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, decay=0.99, quantization_dropout=0.0
-        )
+        ours = make_ours()
         peer = make_peer()
         x = torch.randn(n // STEPS, DIM, STEPS)
         x_peer = x.transpose(1, 2).contiguous()  # ResidualVQ takes (B, n, d)
@@ -245,17 +248,13 @@ def main() -> None:
     )
     results["methods"] = methods
     if args.profile:
-        ours = ResidualVectorQuantizer(
-            dim=DIM, num_quantizers=LAYERS, num_embeddings=CODES, decay=0.99, quantization_dropout=0.0
-        )
+        ours = make_ours()
         x = torch.randn(4096 // STEPS, DIM, STEPS)
         for _ in range(3):
             train_step(ours, x)()
-        for case, fn in (("train", train_step(ours, x)), ("encode", None)):
-            if fn is None:
-                ours.eval()
-                fn = encode(ours, x)
-            gemm, rest, total = time_split(fn)
+        for case in ("train", "encode"):
+            ours.train(case == "train")
+            gemm, rest, total = time_split(train_step(ours, x) if case == "train" else encode(ours, x))
             print(f"4,096-vector {case} by operator (CPU ms per call, torch's profiler): {total:.1f} in all, "
                   f"the distance products {gemm:.1f}; the most of the rest: "
                   + ", ".join(f"{n.removeprefix('aten::')} {ms:.2f}" for n, ms in rest))  # fmt: skip

@@ -84,6 +84,28 @@ def tiny_training() -> list[str]:
     return list(TINY_TRAINING)
 
 
+@pytest.fixture
+def fit_with_callback(tmp_path, compose, tiny_training) -> Callable[..., dict]:
+    """fit_with_callback("module.Class", *overrides): the real run_training, in this process, of a
+    tiny training with that callback added (cfg.callbacks.extra), its scalars read every 5 steps
+    and no validation before the end; its metrics."""
+
+    def fit(callback: str, *overrides: str) -> dict:
+        from omegaconf import OmegaConf
+
+        from motion_rvq.training.fit import run_training
+
+        cfg = compose(
+            "train", *tiny_training, "trainer.log_every_n_steps=5", "trainer.val_check_interval=1000",
+            *overrides, outside_run=True,
+        )  # fmt: skip
+        OmegaConf.set_struct(cfg, False)
+        cfg.callbacks.extra = [{"_target_": callback}]
+        return run_training(cfg, tmp_path)
+
+    return fit
+
+
 @pytest.fixture(scope="session")
 def smooth_motion() -> Callable[..., torch.Tensor]:
     """smooth_motion(batch, dim, frames, seed=0): smooth test motion (B, D, N), a few sinusoids each."""

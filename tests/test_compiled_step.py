@@ -194,9 +194,7 @@ class ReadWindow(L.Callback):
         self.reads.on = False
 
 
-def test_a_real_fit_reads_no_value_back_in_its_training_and_validation_steps(
-    tmp_path, compose, tiny_training
-):
+def test_a_real_fit_reads_no_value_back_in_its_training_and_validation_steps(fit_with_callback):
     """Lightning's loop around the step too, through the real run_training: no training step
     reads a device value back between the scalars' reads (every log_every_n_steps, one
     .tolist()). Neither a progress-bar value (Lightning reads those back at every step, so none
@@ -204,19 +202,9 @@ def test_a_real_fit_reads_no_value_back_in_its_training_and_validation_steps(
     device). The one read left is the dropout depth's draw from torch's CPU generator, a host
     tensor also when training on a GPU. Nor does a validation step (the rate-distortion curve
     decodes its own tokens unchecked)."""
-    from omegaconf import OmegaConf
-
-    from motion_rvq.training.fit import run_training
-
-    cfg = compose(
-        "train", *tiny_training, "trainer.max_steps=12", "trainer.log_every_n_steps=5",
-        "trainer.val_check_interval=1000", outside_run=True,
-    )  # fmt: skip
-    OmegaConf.set_struct(cfg, False)
-    cfg.callbacks.extra = [{"_target_": f"{__name__}.ReadWindow"}]
     ReadWindow.reads = reads = DeviceReads()
     with reads:
-        metrics = run_training(cfg, tmp_path)
+        metrics = fit_with_callback(f"{__name__}.ReadWindow", "trainer.max_steps=12")
     assert metrics["status"] == "completed"
     elsewhere = [s for s in reads.sites if not any(site.startswith("draw_num_active ") for site in s)]
     assert not elsewhere, "a device value read back in a training or validation step, at:\n" + "\n".join(

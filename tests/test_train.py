@@ -249,26 +249,15 @@ class PoisonedBatch(L.Callback):
             self.seen["after"] = self.snapshot(trainer, pl_module)
 
 
-def test_in_a_real_fit_a_non_finite_step_leaves_the_weights_and_optimizer_state_untouched(
-    tmp_path, compose, tiny_training
-):
+def test_in_a_real_fit_a_non_finite_step_leaves_the_weights_and_optimizer_state_untouched(fit_with_callback):
     """Through Lightning's loop, not only the optimizer alone: the flag reaches the fused AdamW
     that Lightning steps, which skips the update on the device; the check, at the next scalars'
     read, names the step and stops the run."""
-    from omegaconf import OmegaConf
-
-    from motion_rvq.training.fit import run_training
     from motion_rvq.training.guard import NonFiniteLossError
 
-    cfg = compose(
-        "train", *tiny_training, "trainer.max_steps=20", "trainer.log_every_n_steps=5",
-        "trainer.val_check_interval=1000", outside_run=True,
-    )  # fmt: skip
-    OmegaConf.set_struct(cfg, False)
-    cfg.callbacks.extra = [{"_target_": f"{__name__}.PoisonedBatch"}]
     PoisonedBatch.seen = seen = {}
     with pytest.raises(NonFiniteLossError, match=f"not finite at step {PoisonedBatch.STEP}: loss=nan"):
-        run_training(cfg, tmp_path)
+        fit_with_callback(f"{__name__}.PoisonedBatch", "trainer.max_steps=20")
     before, after = seen["before"], seen["after"]
     assert all(torch.isfinite(p).all() for p in after["params"])
     for p, q in zip(before["params"], after["params"], strict=True):

@@ -163,9 +163,8 @@ class RVQVAEModule(L.LightningModule):
         self.register_buffer("std", torch.ones(dim) if std is None else torch.as_tensor(std).float().clone())
         self._val: dict[str, Tensor] = {}
         self.val_histograms: dict[str, Tensor] = {}
-        self.val_examples: tuple | None = (
-            None  # (motion, recon, lengths, names) of the first val motions, tensors but names
-        )
+        # (motion, recon, lengths, names) of the first val motions: tensors, but the names
+        self.val_examples: tuple | None = None
         self.num_examples = int(num_examples)  # callbacks.num_render_motions: drawn after each validation
         # val/<key>: MPJPE, PA-MPJPE (per sequence, per frame) and the acceleration error, in mm
         self.val_errors = torch.nn.ModuleDict(joint_errors(dim))
