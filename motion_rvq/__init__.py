@@ -18,6 +18,8 @@ _LAZY = {
     "VectorQuantizer": "motion_rvq.model.quantizer",
     "ResidualVectorQuantizer": "motion_rvq.model.quantizer",
     "compute_rvq_loss": "motion_rvq.losses",
+    "load_tokenizer": "motion_rvq.inference",
+    "Tokenizer": "motion_rvq.inference",
 }
 
 __all__ = [*_LAZY, "__version__"]

@@ -98,6 +98,13 @@ class Tokenizer:
                 f"features have shape {tuple(x.shape)}: expected one motion (T, {self.feature_dim}) of raw "
                 f"features (the checkpoint {self.ckpt_path} was trained on {self.feature_dim} dims)"
             )
+        finite = torch.isfinite(x).all(dim=1)
+        if not bool(finite.all()):
+            frame = int((~finite).nonzero()[0, 0])
+            dim = int((~torch.isfinite(x[frame])).nonzero()[0, 0])
+            raise ValueError(
+                f"features contain NaN or Inf (first at frame {frame}, dim {dim}): expected finite raw features"
+            )
         return ((x - self.mean) / self.std).T.unsqueeze(0)
 
     @torch.no_grad()
@@ -112,10 +119,13 @@ class Tokenizer:
         t = torch.as_tensor(np.asarray(tokens) if not isinstance(tokens, Tensor) else tokens)
         if t.dim() == 1:
             t = t.unsqueeze(0)
-        if t.dim() != 2 or not 1 <= t.shape[0] <= self.num_quantizers:
+        if t.dim() != 2 or not 1 <= t.shape[0] <= self.num_quantizers or t.shape[1] < 1:
             raise ValueError(
-                f"tokens have shape {tuple(t.shape)}: expected (k, n) with 1 <= k <= {self.num_quantizers}"
+                f"tokens have shape {tuple(t.shape)}: expected (k, n) with 1 <= k <= {self.num_quantizers} "
+                "and n >= 1"
             )
+        if t.is_floating_point() or t.is_complex() or t.dtype == torch.bool:
+            raise ValueError(f"tokens have dtype {t.dtype}: expected integer code indices")
         t = t.to(device=self.device, dtype=torch.long)
         recon = self.model.decode_from_tokens([row.unsqueeze(0) for row in t])  # (1, D, n * ratio)
         return self.denormalize(recon[0].T)
@@ -131,7 +141,14 @@ class Tokenizer:
         """Tokens (k, n) of the first k layers -> raw features (n * ratio, D) float32 numpy, cropped
         to `length` frames if given (a motion of T frames: length=T)."""
         features = self.decode(tokens).cpu().numpy()
-        return features if length is None else features[: int(length)]
+        if length is None:
+            return features
+        if isinstance(length, bool) or int(length) != length or not 1 <= length <= len(features):
+            raise ValueError(
+                f"length={length!r}: expected a whole number of frames in 1..{len(features)} "
+                f"(these tokens decode to {len(features)} frames)"
+            )
+        return features[: int(length)]
 
     def tokens_to_joints(self, tokens: Any, length: int | None = None) -> np.ndarray:
         """Tokens (k, n) -> joint positions (T, J, 3) metres, T = length or n * ratio; the skeleton
@@ -171,7 +188,13 @@ def resolve_device(name: str) -> torch.device:
     """'auto' -> cuda when available, else cpu; anything else as torch names it."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(f"device={name!r}: {e} (expected auto, cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={name!r}: no CUDA device is available here (expected auto or cpu)")
+    return device
 
 
 def load_tokenizer(ckpt_path: str | os.PathLike, map_location: Any = "cpu") -> Tokenizer:
@@ -198,6 +221,11 @@ def load_tokenizer(ckpt_path: str | os.PathLike, map_location: Any = "cpu") -> T
         raise CheckpointError(
             f"checkpoint {path}: mean {tuple(mean.shape)} / std {tuple(std.shape)} do not match the "
             f"model's input_dim={model.input_dim}"
+        )
+    if not bool(torch.isfinite(mean).all()) or not bool((torch.isfinite(std) & (std > 0)).all()):
+        raise CheckpointError(
+            f"checkpoint {path}: its normalisation statistics are not usable (expected a finite mean and "
+            "a finite std > 0 in every dim)"
         )
     device = mean.device
     model = model.to(device).eval()

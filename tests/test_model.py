@@ -287,6 +287,14 @@ def test_quantizer_runs_in_float32_under_autocast():
         (lambda m: small_model(decay=1.0), ["decay=1.0", "[0.0, 1.0)"]),
         (lambda m: small_model(quantization_dropout=1.5), ["quantization_dropout=1.5"]),
         (lambda m: m.decode_from_tokens([torch.full((1, 4), 40)]), ["[0, 32)"]),
+        (
+            lambda m: m.decode_from_tokens([torch.full((1, 4), 1.5)]),
+            ["tokens[0]", "torch.float32", "integer"],
+        ),
+        (lambda m: m.decode_from_tokens([torch.zeros(1, 0, dtype=torch.long)]), ["tokens[0]", "(1, 0)"]),
+        (lambda m: m.encode_to_tokens(torch.randn(1, 12, 16), num_layers=0), ["num_layers=0", ">= 1"]),
+        (lambda m: m.encode_to_tokens(torch.randn(1, 12, 16), num_layers=-1), ["num_layers=-1"]),
+        (lambda m: m.encode_to_tokens(torch.randn(1, 12, 16), num_layers=7), ["num_layers=7", "at most"]),
         (lambda m: m.quantizer(torch.randn(2, 15, 4)), ["z", "(2, 15, 4)", "latent_dim=16"]),
     ],
 )
@@ -296,6 +304,15 @@ def test_bad_input_raises_a_value_error_naming_the_problem(make, words):
         make(model)
     for word in words:
         assert word in str(info.value), (word, str(info.value))
+
+
+def test_tokens_of_any_integer_dtype_decode_alike():
+    """int16 is what motion-rvq-tokenize writes: it decodes as the int64 tokens it came from."""
+    model = small_model().eval()
+    tokens = model.encode_to_tokens(torch.randn(2, 12, 16))
+    expected = model.decode_from_tokens(tokens)
+    for dtype in (torch.int16, torch.int32, torch.uint8):
+        assert torch.equal(model.decode_from_tokens([t.to(dtype) for t in tokens]), expected), dtype
 
 
 @pytest.mark.parametrize("ratio", [1, 2, 8])

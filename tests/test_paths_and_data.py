@@ -239,6 +239,74 @@ def test_tokenize_never_overwrites_a_source_motion(compose, trained, tmp_path):
     assert files_under(tmp_path) == before
 
 
+def nan_copy(trained: dict, tmp_path: Path) -> tuple[Path, Path]:
+    """bad_copy's data with three good test motions and, second, one with a NaN: (data, its file)."""
+    data = bad_copy(trained, tmp_path, "placeholder")
+    names = sorted(p.stem for p in (data / "new_joint_vecs").glob("*.npy"))[:3]
+    motion = np.load(data / "new_joint_vecs" / f"{names[0]}.npy")
+    motion[5, 7] = np.nan
+    bad = data / "new_joint_vecs" / "with_nan.npy"
+    np.save(bad, motion)
+    (data / "test.txt").write_text("\n".join([names[0], "with_nan", *names[1:]]) + "\n")
+    return data, bad
+
+
+def test_a_bad_motion_file_stops_tokenize_with_out_dir_as_it_was(compose, trained, tmp_path):
+    """Every motion is tokenized into a staging directory before any file of out_dir changes: a
+    failure on the second motion leaves an earlier run's tokens and index.json as they were, and a
+    new out_dir is not created."""
+    from motion_rvq.cli.tokenize import run_tokenize
+
+    data, bad = nan_copy(trained, tmp_path)
+    common = ["data=synthetic", "data.builder=null", f"data.data_dir={data}", f"ckpt_path={trained['ckpt']}"]
+    out = tmp_path / "O"
+    (data / "test.txt").write_text((data / "test.txt").read_text().replace("with_nan\n", ""))
+    run_tokenize(compose("tokenize", *common, f"out_dir={out}", outside_run=True))
+    before = files_under(out)
+    assert len(before) == 4 and (out / "index.json") in before  # three motions and the index
+    (data / "test.txt").write_text("with_nan\n" + (data / "test.txt").read_text())
+    expected = f"motion file {bad} cannot be read: contains NaN"
+    for target in (out, tmp_path / "new"):
+        with pytest.raises(
+            MotionDataError, match=re.escape(expected) + r".*left as it was.*on_bad_file=skip"
+        ):
+            run_tokenize(compose("tokenize", *common, f"out_dir={target}", outside_run=True))
+    assert files_under(out) == before and sorted(out.iterdir()) == sorted(before)  # no staging left
+    assert not (tmp_path / "new").exists()
+
+
+def test_tokenize_with_on_bad_file_skip_leaves_the_bad_file_out_by_name(compose, trained, tmp_path):
+    from motion_rvq.cli.tokenize import run_tokenize
+
+    data, bad = nan_copy(trained, tmp_path)
+    common = ["data=synthetic", "data.builder=null", f"data.data_dir={data}", f"ckpt_path={trained['ckpt']}"]
+    out = tmp_path / "O"
+    with pytest.warns(UserWarning, match=r"(?s)left out 1 bad motion file.*with_nan\.npy"):
+        index = run_tokenize(
+            compose("tokenize", *common, f"out_dir={out}", "data.on_bad_file=skip", outside_run=True)
+        )
+    listed = (data / "test.txt").read_text().split()
+    assert index["names"] == [n for n in listed if n != "with_nan"] and len(index["names"]) == 3
+    assert len(index["skipped_files"]) == 1 and str(bad) in index["skipped_files"][0]
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [*(f"{n}.npy" for n in index["names"]), "index.json"]
+    )
+    assert json.loads((out / "index.json").read_text()) == index
+    assert index["ckpt_path"] == str(trained["ckpt"].resolve())
+
+
+def test_tokenize_refuses_an_out_dir_that_is_a_file(compose, trained, tmp_path):
+    from motion_rvq.cli.tokenize import run_tokenize
+    from motion_rvq.protocol import EvalConfigError
+
+    data, _ = nan_copy(trained, tmp_path)
+    (tmp_path / "afile").write_text("mine")
+    common = ["data=synthetic", "data.builder=null", f"data.data_dir={data}", f"ckpt_path={trained['ckpt']}"]
+    with pytest.raises(EvalConfigError, match=r"^out_dir=.*afile is a file: expected a directory"):
+        run_tokenize(compose("tokenize", *common, f"out_dir={tmp_path / 'afile'}", outside_run=True))
+    assert (tmp_path / "afile").read_text() == "mine"
+
+
 @pytest.mark.parametrize("name", [n for n in ESCAPING if n != "..npy"])  # split files drop a .npy, --name not
 def test_render_refuses_a_name_with_path_parts(trained, tmp_path, capsys, name):
     from motion_rvq.cli.render import main as render_main
@@ -371,6 +439,53 @@ def test_the_tokenizer_has_tokens_to_features_and_tokens_to_joints_as_methods(tr
     joints = tok.tokens_to_joints(tokens, length=len(raw))
     assert joints.shape == (len(raw), 22, 3)
     np.testing.assert_array_equal(joints, tokens_to_joints(tok, tokens, length=len(raw)))
+
+
+@pytest.mark.parametrize(
+    ("call", "words"),
+    [
+        (lambda tok, t, raw: tok.tokens_to_features(t, length=0), ["length=0", "1.."]),
+        (lambda tok, t, raw: tok.tokens_to_features(t, length=-3), ["length=-3"]),
+        (lambda tok, t, raw: tok.tokens_to_joints(t, length=t.shape[1] * 4 + 1), ["decode to"]),
+        (lambda tok, t, raw: tok.tokens_to_features(t, length=2.5), ["length=2.5", "whole number"]),
+        (lambda tok, t, raw: tok.decode(t.astype(np.float32) + 0.7), ["float32", "integer"]),
+        (lambda tok, t, raw: tok.decode(t[:, :0]), ["n >= 1"]),
+        (
+            lambda tok, t, raw: tok.encode(np.where(np.arange(len(raw))[:, None] == 3, np.nan, raw)),
+            ["NaN", "frame 3"],
+        ),
+    ],
+)
+def test_the_tokenizer_refuses_what_it_cannot_honour(trained, call, words):
+    from motion_rvq.inference import load_tokenizer
+
+    tok = load_tokenizer(trained["ckpt"])
+    name = (trained["data"] / "test.txt").read_text().split()[0]
+    raw = np.load(trained["data"] / "new_joint_vecs" / f"{name}.npy")
+    with pytest.raises(ValueError) as info:
+        call(tok, tok.encode(raw).numpy().astype(np.int16), raw)
+    assert all(word in str(info.value) for word in words), str(info.value)
+
+
+def test_a_checkpoint_path_that_is_no_checkpoint_file_is_named_for_what_it_is(trained, tmp_path):
+    import torch
+
+    from motion_rvq.inference import load_tokenizer, resolve_device
+    from motion_rvq.training.checkpoints import CheckpointError
+
+    run_dir = trained["ckpt"].parent.parent
+    with pytest.raises(
+        CheckpointError, match=r"is a directory: expected a \.ckpt file .*checkpoints/last\.ckpt"
+    ):
+        load_tokenizer(run_dir)
+    (tmp_path / "notes.txt").write_text("hello\n")
+    with pytest.raises(CheckpointError, match=r"neither a zip-format torch file nor a legacy torch pickle"):
+        load_tokenizer(tmp_path / "notes.txt")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match=r"device='cuda': no CUDA device is available here"):
+            resolve_device("cuda")
+    with pytest.raises(ValueError, match=r"device='gpu0'"):
+        resolve_device("gpu0")
 
 
 # ------------------------------------------------------------------------- bad files, workers

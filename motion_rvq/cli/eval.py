@@ -88,7 +88,7 @@ def run_eval(
         data=data.name,
         data_source=data.source,
         data_dir=str(dm.data_dir),
-        ckpt_path=str(ckpt_path),
+        ckpt_path=str(Path(ckpt_path).resolve()),
         normalization="checkpoint",
         skipped_files=[line.strip() for message in skipped for line in message.splitlines()[1:]],
         **extra,

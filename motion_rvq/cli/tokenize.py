@@ -4,7 +4,13 @@ Writes the tokens of every motion listed in a split (`split=test` by default; `s
 train, val and test) to `O/<name>.npy`: int16 (num_quantizers, ceil(T / ratio)), whole motions
 (no length filter, no crop), raw features normalised with the checkpoint's Mean/Std. Then
 `O/index.json`: names, splits, lengths in frames, token lengths, the checkpoint's path and
-config, num_quantizers, num_embeddings, downsampling_ratio, fps. Every file is written atomically.
+config, num_quantizers, num_embeddings, downsampling_ratio, fps.
+
+The tokens are written into a staging directory inside O first; only once every motion is
+tokenized are they moved into place (the old index.json removed first, the new one written
+last), so a run that fails on a bad motion file leaves O as it was. A bad file (unreadable, NaN,
+the wrong shape) is an error naming it, or with `data.on_bad_file=skip` left out with a warning
+and listed in index.json's `skipped_files`.
 
 The way back: `motion_rvq.inference` (load_tokenizer, load_tokens, Tokenizer.tokens_to_features
 and tokens_to_joints; `tokens[:k]` for coarser motion).
@@ -17,6 +23,10 @@ be none of the motion files read, all before the first file is written.
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -53,10 +63,30 @@ def tokenize_motion(tokenizer: Any, features: np.ndarray) -> np.ndarray:
     return tokenizer.encode(features).cpu().numpy().astype(TOKEN_DTYPE)
 
 
+def stage_tokens(tokenizer: Any, path: Path, staged: Path, ckpt_path: str) -> tuple[int, int]:
+    """Tokenize the motion file `path` into `staged`; (frames, token steps). MotionDataError naming
+    the file when it cannot be read or is not (T, feature_dim) as the checkpoint was trained on."""
+    try:
+        features = np.asarray(read_motion(path), dtype=np.float32)
+    except (BadMotionFile, FileNotFoundError) as e:
+        reason = getattr(e, "reason", None) or str(e)
+        raise MotionDataError(f"motion file {path} cannot be read: {reason}") from None
+    if features.ndim != 2 or features.shape[1] != tokenizer.feature_dim or len(features) < 1:
+        raise MotionDataError(
+            f"motion file {path} has shape {features.shape}: expected (T, {tokenizer.feature_dim}) "
+            f"as the checkpoint {ckpt_path} was trained on"
+        )
+    tokens = tokenize_motion(tokenizer, features)
+    save_npy_atomic(staged, tokens)
+    return len(features), int(tokens.shape[1])
+
+
 def output_paths(out_dir: Path, names: Sequence[str], sources: Sequence[Path]) -> list[Path]:
     """OUT_DIR/<name>.npy for each (plain) name, each checked to resolve inside `out_dir` and onto
     none of the `sources` (the motion files read): an EvalConfigError naming out_dir otherwise,
     before anything is written."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise EvalConfigError(f"out_dir={out_dir} is a file: expected a directory (new or existing)")
     paths = [out_dir / f"{name}.npy" for name in names]
     read = {source.resolve() for source in sources}
     for path in [*paths, out_dir / INDEX_FILE]:
@@ -95,24 +125,45 @@ def run_tokenize(
     listed = [(dm.splits[role], name) for role in roles for name in read_split(dm.data_dir, dm.splits[role])]
     sources = [motion_path(dm.data_dir, name) for _, name in listed]
     targets = output_paths(out_dir, [name for _, name in listed], sources)
-    names, splits, lengths, token_lengths = [], [], [], []
-    for (split, name), path, target in zip(listed, sources, targets, strict=True):
-        try:
-            features = np.asarray(read_motion(path), dtype=np.float32)
-        except (BadMotionFile, FileNotFoundError) as e:
-            reason = getattr(e, "reason", None) or str(e)
-            raise MotionDataError(f"motion file {path} cannot be read: {reason}") from None
-        if features.ndim != 2 or features.shape[1] != tokenizer.feature_dim or len(features) < 1:
-            raise MotionDataError(
-                f"motion file {path} has shape {features.shape}: expected (T, {tokenizer.feature_dim}) "
-                f"as the checkpoint {ckpt_path} was trained on"
+    staged, skipped, created = {}, [], not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".tokenize-", suffix=".tmp", dir=out_dir))
+    try:
+        for path, target in zip(sources, targets, strict=True):
+            if target in staged:  # a name listed twice (one split file, or two with split=all)
+                continue
+            try:
+                staged[target] = stage_tokens(tokenizer, path, staging / target.name, ckpt_path)
+            except MotionDataError as e:
+                if cfg.data.get("on_bad_file", "error") != "skip":
+                    raise MotionDataError(
+                        f"{e}; out_dir={out_dir} is left as it was (data.on_bad_file=skip leaves such files out)"
+                    ) from None
+                skipped.append(str(e))
+                staged[target] = None
+        if skipped:
+            warnings.warn(
+                f"data.on_bad_file=skip: left out {len(skipped)} bad motion file(s):\n  "
+                + "\n  ".join(skipped),
+                stacklevel=1,
             )
-        tokens = tokenize_motion(tokenizer, features)
-        save_npy_atomic(target, tokens)
-        names.append(name)
-        splits.append(split)
-        lengths.append(len(features))
-        token_lengths.append(int(tokens.shape[1]))
+        (out_dir / INDEX_FILE).unlink(missing_ok=True)  # until the new one: no index over a mixed folder
+        for target, shape in staged.items():
+            if shape is not None:
+                os.replace(staging / target.name, target)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        if created and not any(out_dir.iterdir()):
+            out_dir.rmdir()
+        raise
+    shutil.rmtree(staging, ignore_errors=True)
+    kept = [
+        (entry, target) for entry, target in zip(listed, targets, strict=True) if staged[target] is not None
+    ]
+    names = [name for (_, name), _ in kept]
+    splits = [split for (split, _), _ in kept]
+    lengths = [staged[target][0] for _, target in kept]
+    token_lengths = [staged[target][1] for _, target in kept]
     index = {
         "names": names,
         "splits": splits,
@@ -122,13 +173,14 @@ def run_tokenize(
         "data": data.name,
         "data_source": data.source,
         "data_dir": str(dm.data_dir),
-        "ckpt_path": str(ckpt_path),
+        "ckpt_path": str(Path(ckpt_path).resolve()),
         "config": tokenizer.config,
         "num_quantizers": tokenizer.num_quantizers,
         "num_embeddings": tokenizer.num_embeddings,
         "downsampling_ratio": tokenizer.downsampling_ratio,
         "fps": tokenizer.fps,
         "dtype": np.dtype(TOKEN_DTYPE).name,
+        "skipped_files": skipped,
     }
     save_json_atomic(out_dir / INDEX_FILE, index)
     return index

@@ -638,7 +638,12 @@ class ResidualVectorQuantizer(nn.Module):
     def encode(self, z: Tensor, mask: Tensor | None = None, num_layers: int | None = None) -> list[Tensor]:
         """Indices (B, n) of the first `num_layers` layers (default all); no buffer changes."""
         mask = check_latent(z, mask, self.layers[0].dim)
-        layers = list(self.layers[: num_layers or self.num_quantizers])
+        num_layers = self.num_quantizers if num_layers is None else check_int("num_layers", num_layers, 1)
+        if num_layers > self.num_quantizers:
+            raise ValueError(
+                f"num_layers={num_layers}: expected at most num_quantizers={self.num_quantizers}"
+            )
+        layers = list(self.layers[:num_layers])
         return residual_quantize(z, mask, layers, update=False, workspace=self.workspace)[1]
 
     @torch.no_grad()
@@ -650,9 +655,19 @@ class ResidualVectorQuantizer(nn.Module):
         tokens = list(tokens)
         if not 1 <= len(tokens) <= self.num_quantizers:
             raise ValueError(f"tokens has {len(tokens)} layers: expected 1..{self.num_quantizers}")
+        for i, idx in enumerate(tokens):
+            if (
+                not isinstance(idx, Tensor)
+                or idx.is_floating_point()
+                or idx.is_complex()
+                or idx.dtype == torch.bool
+            ):
+                kind = idx.dtype if isinstance(idx, Tensor) else type(idx).__name__
+                raise ValueError(f"tokens[{i}] is {kind}: expected an integer tensor of code indices")
+        tokens = [idx if idx.dtype in (torch.int64, torch.int32) else idx.long() for idx in tokens]
         first = tokens[0]
-        if first.dim() != 2:
-            raise ValueError(f"tokens[0] has shape {tuple(first.shape)}: expected (batch, steps)")
+        if first.dim() != 2 or first.numel() == 0:
+            raise ValueError(f"tokens[0] has shape {tuple(first.shape)}: expected (batch, steps), both >= 1")
         real = first >= 0
         b, n = first.shape
         quantized = None

@@ -56,6 +56,11 @@ def load_checkpoint(
     lightning: also require a Lightning checkpoint (a dict with a 'state_dict').
     """
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(
+            f"checkpoint {path} is a directory: expected a .ckpt file written by motion-rvq-train "
+            f"(such as {path / 'checkpoints' / 'last.ckpt'})"
+        )
     if not path.is_file():
         raise CheckpointError(
             f"checkpoint {path} does not exist (expected a .ckpt file written by motion-rvq-train)"
@@ -69,6 +74,13 @@ def load_checkpoint(
                 "it needs pickle to load (arbitrary objects, not only tensors and primitives); "
                 "motion-rvq never loads pickled checkpoints"
             )
+        elif "CUDA device" in str(e) and not torch.cuda.is_available():
+            raise CheckpointError(
+                f"checkpoint {path} cannot be loaded onto {map_location}: no CUDA device is available "
+                "here (use the CPU: device=cpu, or map_location='cpu')"
+            ) from None
+        elif not _torch_file_start(path):
+            reason = "it is neither a zip-format torch file nor a legacy torch pickle"
         raise CheckpointError(
             f"checkpoint {path} cannot be read: {reason} (truncated, corrupted or not a "
             "motion-rvq checkpoint)"
@@ -76,6 +88,16 @@ def load_checkpoint(
     if lightning and (not isinstance(checkpoint, dict) or "state_dict" not in checkpoint):
         raise CheckpointError(f"checkpoint {path} has no 'state_dict': not a Lightning checkpoint")
     return checkpoint
+
+
+def _torch_file_start(path: Path) -> bool:
+    """Whether `path` begins as torch.save writes: a zip archive, or a legacy pickle (protocol 2+)."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(4)
+    except OSError:
+        return True  # let the load's own reason stand
+    return head.startswith(b"PK\x03\x04") or head[:1] == b"\x80"
 
 
 def no_space_left(error: BaseException, run_dir: str | os.PathLike | None = None) -> NoSpaceLeft | None:
