@@ -22,6 +22,16 @@ def event_files(directory: Path) -> list[Path]:
     return sorted(directory.glob("events.out.tfevents.*"))
 
 
+def as_tensorboard_shows(run: Path) -> dict[str, list[tuple[int, float]]]:
+    """The scalars of a run directory as TensorBoard shows them: its event files read in order as
+    one run, each session's purge_step applied."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
 def read_tensorboard(run: Path) -> dict:
     """One TensorBoard run directory: {"scalars": {tag: [(step, value)]}, "images": {tag: [step]},
     "hparams": [names in the table's order], "values": {name: value}}."""
@@ -173,9 +183,32 @@ def test_a_resumed_sweep_job_continues_in_its_tensorboard_run(smoke_sweep, comma
     commands("motion-rvq-train", f"resume={job}", "trainer.max_steps=5")
     assert len(event_files(run)) == before + 1
     assert not event_files(job / "tensorboard")  # no second run beside it
-    steps = [s for s, _ in read_tensorboard(run)["scalars"]["train/loss"]]
-    assert sorted(set(steps)) == list(range(5))
+    for view in (read_tensorboard(run)["scalars"], as_tensorboard_shows(run)):  # each file, and as one run
+        assert sorted(s for s, _ in view["train/loss"]) == list(range(5))  # once each
+        # the validation at the resumed step ran before its checkpoint and is not repeated: it stays
+        assert sorted(s for s, _ in view["val/mpjpe_mm"]) == [3, 5]
     assert json.loads((job / "metrics.json").read_text())["step"] == 5
+
+
+def test_resuming_drops_only_what_the_killed_session_logged_past_its_checkpoint(tmp_path):
+    """drop_events_past on a real event file: the events after the step and the training scalars
+    at it go, the validation at it stays, and a torn last record (killed mid-write) is cut off."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from motion_rvq.training.logging import drop_events_past
+
+    writer = SummaryWriter(str(tmp_path))
+    for step in range(8):
+        writer.add_scalar("train/loss", float(step), step)
+        if step % 3 == 0:
+            writer.add_scalar("val/mpjpe_mm", 100.0 - step, step)
+    writer.close()
+    (events,) = event_files(tmp_path)
+    events.write_bytes(events.read_bytes() + b"\x20\x00\x00\x00\x00\x00\x00\x00torn")
+    drop_events_past(events, 3)
+    for view in (read_tensorboard(tmp_path)["scalars"], as_tensorboard_shows(tmp_path)):
+        assert [s for s, _ in view["train/loss"]] == [0, 1, 2]
+        assert [s for s, _ in view["val/mpjpe_mm"]] == [0, 3]
 
 
 # --------------------------------------------------------------------------- in-process pieces

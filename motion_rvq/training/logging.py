@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import logging
+import struct
 import sys
 import time
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from lightning.pytorch.callbacks import TQDMProgressBar
 from lightning.pytorch.callbacks.progress import ProgressBar
 from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
+
+from motion_rvq.atomic import atomic_write
 
 HP_METRICS = ("val/mpjpe_mm", "val/rec", "val/loss", "val/vel", "val/commit")
 # Config keys that say how a run is run, not what it trains: left out of the HPARAMS table
@@ -352,6 +356,49 @@ def quiet_lightning_tips() -> None:
     )
 
 
+def _event_records(f: BinaryIO) -> Iterator[tuple[bytes, Any]]:
+    """(raw record, Event) for each whole record of a TensorBoard event file, up to a torn or
+    undecodable tail (a session killed mid-write)."""
+    from google.protobuf.message import DecodeError
+    from tensorboard.compat.proto.event_pb2 import Event
+
+    while len(header := f.read(12)) == 12:
+        (length,) = struct.unpack("<Q", header[:8])
+        body = f.read(length + 4)
+        if len(body) != length + 4:
+            return
+        try:
+            event = Event.FromString(body[:length])
+        except DecodeError:
+            return
+        yield header + body, event
+
+
+def drop_events_past(path: Path, step: int) -> None:
+    """Rewrite the event file `path` (atomically) without what a killed session logged past a
+    checkpoint at `step`: every event after `step`, and the training scalars at `step` (those of
+    the step that follows the checkpoint, which the resumed run logs again). The validation at
+    `step` ran before the checkpoint was taken and is not repeated, so it stays; TensorBoard's
+    own purge_step would drop it with the rest."""
+
+    def dropped(event: Any) -> bool:
+        if event.step != step:
+            return event.step > step
+        return any(value.tag.startswith("train/") for value in event.summary.value)
+
+    with path.open("rb") as f:
+        if not any(dropped(event) for _, event in _event_records(f)):
+            return
+
+    def write(out: BinaryIO) -> None:
+        with path.open("rb") as f:
+            for raw, event in _event_records(f):
+                if not dropped(event):
+                    out.write(raw)
+
+    atomic_write(path, write)
+
+
 def run_logger(cfg: Any, run_dir: Path, resuming: bool, resumed_step: int | None) -> RunLogger:
     """The run's TensorBoard logger. A sweep job's TensorBoard run is named after its swept
     overrides; a resumed run continues in the TensorBoard run it wrote before, which drops what
@@ -359,13 +406,18 @@ def run_logger(cfg: Any, run_dir: Path, resuming: bool, resumed_step: int | None
     over: killed before its first checkpoint)."""
     from omegaconf import OmegaConf
 
+    from motion_rvq.runs.ddp import launched_as_rank_zero
+
     job_overrides, swept = hydra_overrides()
     tb_root = run_dir / cfg.logger.name
     version = tensorboard_version(tb_root, run_name(swept), resuming=resuming)
-    purge_step = resumed_step
-    if purge_step is None and any((tb_root / version).glob("events.out.tfevents.*")):
-        purge_step = 0
-    purge = {} if purge_step is None else {"purge_step": purge_step}
+    purge = {}
+    if resumed_step is not None:
+        if launched_as_rank_zero():
+            for events in sorted((tb_root / version).glob("events.out.tfevents.*")):
+                drop_events_past(events, resumed_step)
+    elif any((tb_root / version).glob("events.out.tfevents.*")):
+        purge = {"purge_step": 0}  # started over: TensorBoard hides all the earlier session wrote
     return RunLogger(
         save_dir=str(run_dir),
         name=cfg.logger.name,
