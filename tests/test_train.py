@@ -172,6 +172,24 @@ def test_resume_continues_in_the_run_dir_with_its_saved_config(smoke_run, comman
     assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
 
 
+@pytest.mark.slow
+def test_a_run_killed_after_its_last_checkpoint_resumes_with_its_training_figures(
+    smoke_run, commands, tmp_path
+):
+    """Killed in the final validation (last.ckpt at the last step, metrics.json still running):
+    the resumed run trains no step, and its metrics.json still has every train/* value, from the
+    checkpoint, as the uninterrupted run has them."""
+    run = copy_run(smoke_run[1], tmp_path / "run")
+    finished = metrics(run)
+    assert state(run)["global_step"] == finished["step"] == 7
+    (run / "metrics.json").write_text(json.dumps({"status": "running", "step": 7}))
+    commands("motion-rvq-train", f"resume={run}", "callbacks.progress_bar=none")
+    resumed = metrics(run)
+    assert resumed["status"] == "completed" and resumed["step"] == 7
+    train = {k: v for k, v in finished.items() if k.startswith("train/")}
+    assert train and {k: v for k, v in resumed.items() if k.startswith("train/")} == train
+
+
 def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
     run = tmp_path / "run"
     run.mkdir()

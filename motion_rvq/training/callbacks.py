@@ -58,6 +58,14 @@ class MetricsJson(L.Callback):
         # the latest step's tensors, read back only when metrics.json is written
         self.train_metrics = {k: v for k, v in trainer.callback_metrics.items() if k.startswith("train/")}
 
+    def state_dict(self) -> dict[str, Any]:
+        # in the checkpoint: a run resumed at its last step (killed in its final validation)
+        # trains no step that would give them again, and its metrics.json still has them
+        return {"train_metrics": scalar_metrics(self.train_metrics, ("train/",))}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.train_metrics = dict(state_dict.get("train_metrics") or {})
+
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.is_global_zero:
             write_metrics(self.path, "running", trainer.global_step, {})
