@@ -100,6 +100,27 @@ def test_a_job_dir_holding_another_config_is_never_overwritten(tmp_path, sweep, 
     assert "model.num_embeddings: saved 16, given 32" in other.stderr
     assert (sw / "0" / "checkpoints" / "last.ckpt").read_bytes() == before
     assert statuses(sw)["0"]["status"] == "completed"
+    # nor its overrides, which Hydra rewrote for the refused job: the summary reads them
+    assert (sw / "0" / ".hydra" / "overrides.yaml").read_text() == (
+        grid_dir / "0" / ".hydra" / "overrides.yaml"
+    ).read_text()
+
+
+def test_a_rerun_that_leaves_an_override_out_is_refused_and_one_with_more_steps_continues(
+    tmp_path, sweep, grid
+):
+    """The whole saved config is compared, not only the keys on the new command line: the grid
+    without its trainer.max_steps=4 means debug=smoke's 10 steps, which continue each job from its
+    last checkpoint; with model.num_quantizers left out (debug=smoke's 6) it is refused."""
+    _, grid_dir = grid
+    sw = copy_run(grid_dir, tmp_path / "sw")
+    dropped = sweep(sw, "model.num_embeddings=16,32")
+    assert dropped.returncode != 0 and "model.num_quantizers: saved 1, given 6" in dropped.stderr
+    assert statuses(sw) == statuses(grid_dir)
+    more = sweep(sw, *GRID[1:])
+    assert more.returncode == 0, more.stderr[-2000:]
+    assert more.stdout.count("resuming the unfinished job") == 4
+    assert all(m["status"] == "completed" and m["step"] == 10 for m in statuses(sw).values())
 
 
 @pytest.mark.slow

@@ -106,7 +106,7 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         if cfg.get("resume"):
             cfg = resume_config(cfg, run_dir, overrides)
         elif in_sweep:
-            state = sweep_job_state(cfg, run_dir, overrides)
+            state = sweep_job_state(cfg, run_dir)
             if state == "completed":
                 print(f"motion-rvq-train: {run_dir} is already completed; skipped")
                 return monitored_value(cfg, read_job(run_dir, run_dir.name).metrics)

@@ -3,7 +3,7 @@ change), and a sweep job rerun by the same command (new, completed or unfinished
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -11,10 +11,14 @@ from omegaconf import DictConfig, OmegaConf
 
 from motion_rvq.atomic import save_text_atomic
 from motion_rvq.config.schema import ConfigError
-from motion_rvq.runs.sweeps import read_job
+from motion_rvq.runs.sweeps import as_number, read_job
 from motion_rvq.training.checkpoints import last_checkpoint
 
 RUN_CONFIG = "config.yaml"  # the run's resolved config, in its run directory
+# the Hydra overrides of the run a directory holds, kept beside the .hydra/overrides.yaml that
+# Hydra rewrites for every job started there (also one refused for another config)
+RUN_OVERRIDES = Path(".hydra") / "run_overrides.yaml"
+WHERE_NOT_WHAT = ("paths.", "hydra.")  # config keys that say where a run is, not what it trains
 RESUMABLE_OVERRIDES = (
     "trainer.max_steps",
     "trainer.max_epochs",
@@ -66,6 +70,36 @@ def config_conflicts(cfg: DictConfig, saved: DictConfig, overrides: list[str]) -
     return conflicts
 
 
+def _flat(config: DictConfig) -> dict[str, Any]:
+    def walk(node: Any, prefix: str) -> Iterator[tuple[str, Any]]:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                yield from walk(value, f"{prefix}{key}.")
+        else:
+            yield prefix[:-1], node
+
+    return dict(walk(OmegaConf.to_container(config, resolve=True), ""))
+
+
+def _resumable(key: str) -> bool:
+    return key.startswith(WHERE_NOT_WHAT) or any(
+        key == k or key.startswith(f"{k}.") for k in RESUMABLE_OVERRIDES
+    )
+
+
+def job_config_conflicts(cfg: DictConfig, saved: DictConfig) -> list[str]:
+    """'key: saved X, given Y' for each key of the `saved` run's config that the job's config
+    `cfg` gives another value or leaves out, whether the command line names it or not (a
+    dropped override counts): the resumable keys and where the run is (paths) left out. Keys
+    only `cfg` has (added by a later version) are not compared."""
+    new, old = _flat(cfg), _flat(saved)
+    return [
+        f"{key}: saved {value!r}, given {new.get(key, '(nothing)')!r}"
+        for key, value in old.items()
+        if not _resumable(key) and (key not in new or new[key] != value)
+    ]
+
+
 def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictConfig:
     """The saved config of `run_dir`, with the command line's overrides that may change on resume.
 
@@ -96,26 +130,38 @@ def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictC
     return saved
 
 
-def sweep_job_state(cfg: DictConfig, job_dir: Path, overrides: list[str]) -> str:
+def sweep_job_state(cfg: DictConfig, job_dir: Path) -> str:
     """What a sweep job finds in its directory when the sweep is run again: "new", "completed"
     (skip it) or "unfinished" (resume from its last.ckpt). A directory that holds a run of
     another config is an error, never overwritten."""
     saved_path = job_dir / RUN_CONFIG
     if not saved_path.is_file():
         return "new"
-    conflicts = config_conflicts(cfg, OmegaConf.load(saved_path), overrides)
+    conflicts = job_config_conflicts(cfg, OmegaConf.load(saved_path))
     if conflicts:
+        kept = job_dir / RUN_OVERRIDES
+        if kept.is_file():  # Hydra has just rewritten the job's overrides.yaml with this job's
+            save_text_atomic(job_dir / ".hydra" / "overrides.yaml", kept.read_text())
         raise RunDirConflict(
             f"{job_dir} already holds a run of another config (a different sweep in the same "
-            "hydra.sweep.dir?):\n  " + "\n  ".join(conflicts)
+            "hydra.sweep.dir, or the same one with an override changed or left out?); nothing "
+            "there was changed:\n  " + "\n  ".join(conflicts)
         )
-    if read_job(job_dir, job_dir.name).status == "completed":
-        return "completed"
-    return "unfinished" if last_checkpoint(job_dir).is_file() else "new"
+    job = read_job(job_dir, job_dir.name)
+    resumable = last_checkpoint(job_dir).is_file()
+    if job.status == "completed":
+        done = as_number(job.metrics.get("step"))
+        more = done is not None and 0 < int(cfg.trainer.max_steps) and done < int(cfg.trainer.max_steps)
+        return "unfinished" if more and resumable else "completed"
+    return "unfinished" if resumable else "new"
 
 
 def save_run_config(cfg: DictConfig, run_dir: Path) -> None:
-    """The run's resolved config, written once (a resumed run keeps the original)."""
+    """The run's resolved config, written once (a resumed run keeps the original), and a copy of
+    its Hydra overrides (RUN_OVERRIDES) where Hydra wrote them into the run directory."""
     path = run_dir / RUN_CONFIG
     if not path.exists():
         save_text_atomic(path, OmegaConf.to_yaml(cfg, resolve=True))
+        hydra_overrides = run_dir / ".hydra" / "overrides.yaml"
+        if hydra_overrides.is_file() and not (run_dir / RUN_OVERRIDES).exists():
+            save_text_atomic(run_dir / RUN_OVERRIDES, hydra_overrides.read_text())
