@@ -194,6 +194,8 @@ def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
     run = tmp_path / "run"
     run.mkdir()
     (run / "config.yaml").write_text("model:\n  num_embeddings: 32\n  decay: 0.99\nseed: 1\n")
+    record = '{"status": "completed", "step": 600, "val/mpjpe_mm": 124.88}\n'
+    (run / "metrics.json").write_text(record)
     proc = commands(
         "motion-rvq-train",
         f"resume={run}",
@@ -208,6 +210,36 @@ def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
     assert "model.decay: saved 0.99, given 0.9" in proc.stderr
     assert "seed" not in proc.stderr.split("conflict", 1)[1]  # same value: no conflict
     assert "Traceback" not in proc.stderr
+    assert (run / "metrics.json").read_text() == record  # the run's record is not a refusal's
+
+
+def test_a_resume_that_names_no_run_and_a_new_run_into_a_run_dir_are_refused_touching_nothing(
+    smoke_run, commands, tmp_path
+):
+    run = copy_run(smoke_run[1], tmp_path / "run")
+    (tmp_path / "afile").write_text("mine")
+
+    def files() -> dict:  # but train.log, where Hydra logs each command started in the run dir
+        return {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file() and p.name != "train.log"}
+
+    before = files()
+    cases = {
+        "resume=": "expected the directory of an earlier motion-rvq-train run, got an empty value",
+        f"resume={tmp_path / 'afile'}": "is a file, not a directory",
+        f"resume={tmp_path / 'nowhere'}": "no such directory",
+        f"resume={run / 'checkpoints'}": f"no config.yaml there (expected the directory of an earlier "
+        f"motion-rvq-train run; did you mean resume={run}?)",
+        f"hydra.run.dir={run}": f"already holds a run (config.yaml there); nothing was changed: continue "
+        f"it with motion-rvq-train resume={run}",
+    }
+    ran = commands.together(
+        *(("motion-rvq-train", "debug=smoke", "trainer.max_steps=1", arg) for arg in cases), check=False
+    )
+    for (arg, expected), proc in zip(cases.items(), ran, strict=True):
+        lines = [line for line in proc.stderr.splitlines() if line.strip()]
+        assert proc.returncode == 1 and len(lines) == 1 and expected in lines[0], (arg, proc.stderr[-1500:])
+    assert files() == before  # .hydra/ too: put back as the run's first session wrote it
+    assert not (tmp_path / "nowhere").exists()
 
 
 @pytest.mark.slow

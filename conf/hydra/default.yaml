@@ -1,6 +1,6 @@
 run:
   # a resumed run continues in its own directory
-  dir: ${mrvq.unless_null:${resume},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
+  dir: ${mrvq.resume_run_dir:${resume},outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}}
 sweep:
   dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
   subdir: ${hydra.job.num}

@@ -8,6 +8,7 @@ one job per run directory, `motion_rvq.runs.lock`'s.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import time
@@ -21,12 +22,15 @@ from omegaconf import DictConfig
 
 from motion_rvq.cli.common import CONFIG_DIR, report_failure
 from motion_rvq.config.checks import checked_hydra_main, validate_config
+from motion_rvq.config.resolvers import RUN_CONFIG
 from motion_rvq.config.schema import ConfigError
 from motion_rvq.runs.ddp import child_job, launched_as_rank_zero
 from motion_rvq.runs.lock import holding
 from motion_rvq.runs.resume import (
     RunDirConflict,
+    check_resume_dir,
     job_run_dir,
+    restore_hydra_record,
     resume_config,
     save_run_config,
     sweep_job_state,
@@ -81,6 +85,12 @@ def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
 
     hydra_cfg = HydraConfig.get()
+    if cfg.get("resume") is not None:
+        try:  # before the lock: a resume= that names no run writes nothing where it points
+            check_resume_dir(cfg.resume)
+        except ConfigError as e:
+            report_failure("motion-rvq-train", e, Path(hydra_cfg.runtime.output_dir), traceback_log=False)
+            sys.exit(1)
     run_dir = job_run_dir(cfg, hydra_cfg.runtime.output_dir)
     with one_job_in(run_dir):
         return train(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.mode == RunMode.MULTIRUN)
@@ -113,6 +123,12 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             if state == "unfinished":
                 cfg.resume = str(run_dir)
                 print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
+        elif (run_dir / RUN_CONFIG).is_file() and not cfg.get("ckpt_path") and launched_as_rank_zero():
+            restore_hydra_record(run_dir)
+            raise ConfigError(
+                f"hydra.run.dir={run_dir} already holds a run ({RUN_CONFIG} there); nothing was changed: "
+                f"continue it with motion-rvq-train resume={run_dir}, or give another hydra.run.dir"
+            )
         validate_config(cfg)
         if launched_as_rank_zero():
             save_run_config(cfg, run_dir)
@@ -122,7 +138,7 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         sys.exit(1)
     except Exception as e:
         writer = launched_as_rank_zero()  # the other ranks of torchrun or SLURM write nothing
-        write = writer and (not (run_dir / METRICS_FILE).is_file() or isinstance(e, ConfigError))
+        write = writer and may_record_failure(run_dir / METRICS_FILE, e)
         full = record_failure(run_dir / METRICS_FILE, e, run_dir, write=write)
         if full is not None:
             print(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", file=sys.stderr)
@@ -142,6 +158,20 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
     if launched_as_rank_zero():
         print(_summary(result, run_dir, time.perf_counter() - start))
     return monitored_value(cfg, result)
+
+
+def may_record_failure(metrics_path: Path, error: Exception) -> bool:
+    """Whether a failure before training (a refused config, resume or checkpoint) is written to
+    `metrics_path`: where there is none yet, or where it records an earlier failure of the same
+    kind; never over the record of a run that ran (completed, interrupted, running)."""
+    if not metrics_path.is_file():
+        return True
+    if not isinstance(error, ConfigError):
+        return False
+    try:
+        return json.loads(metrics_path.read_text()).get("status") == "failed"
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def monitored_value(cfg: DictConfig, metrics: dict[str, Any]) -> float | None:

@@ -10,14 +10,16 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from motion_rvq.atomic import save_text_atomic
+from motion_rvq.config.resolvers import RUN_CONFIG, resume_dir_problem
 from motion_rvq.config.schema import ConfigError
 from motion_rvq.runs.sweeps import as_number, read_job
 from motion_rvq.training.checkpoints import last_checkpoint
 
-RUN_CONFIG = "config.yaml"  # the run's resolved config, in its run directory
-# the Hydra overrides of the run a directory holds, kept beside the .hydra/overrides.yaml that
-# Hydra rewrites for every job started there (also one refused for another config)
-RUN_OVERRIDES = Path(".hydra") / "run_overrides.yaml"
+# Hydra's record of the run a directory holds (.hydra/{config,hydra,overrides}.yaml), copied
+# here by its first session: Hydra rewrites those files for every command started there, also
+# one refused for another config, which puts them back (`restore_hydra_record`)
+HYDRA_RECORD = Path(".hydra") / "run"
+HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")
 WHERE_NOT_WHAT = ("paths.", "hydra.")  # config keys that say where a run is, not what it trains
 RESUMABLE_OVERRIDES = (
     "trainer.max_steps",
@@ -38,6 +40,13 @@ RESUMABLE_OVERRIDES = (
 
 class RunDirConflict(ConfigError):
     """The run directory holds a run of another config: nothing there may be touched."""
+
+
+def check_resume_dir(value: Any) -> None:
+    """ConfigError naming `resume=value` and what is wrong where it names no earlier run."""
+    problem = resume_dir_problem(value)
+    if problem is not None:
+        raise ConfigError(f"resume={value}: {problem}")
 
 
 def job_run_dir(cfg: DictConfig, output_dir: str | Path) -> Path:
@@ -107,14 +116,11 @@ def resume_config(cfg: DictConfig, run_dir: Path, overrides: list[str]) -> DictC
     every such key with both values.
     """
     saved_path = run_dir / RUN_CONFIG
-    if not saved_path.is_file():
-        raise ConfigError(
-            f"resume={run_dir}: no {RUN_CONFIG} there (expected the directory of an earlier "
-            "motion-rvq-train run)"
-        )
+    check_resume_dir(cfg.get("resume"))
     saved = OmegaConf.load(saved_path)
     conflicts = config_conflicts(cfg, saved, overrides)
     if conflicts:
+        restore_hydra_record(run_dir)
         raise ConfigError(
             f"resume={run_dir}: overrides conflict with the saved run's config ({saved_path}); "
             "remove them or start a new run:\n  " + "\n  ".join(conflicts)
@@ -139,9 +145,7 @@ def sweep_job_state(cfg: DictConfig, job_dir: Path) -> str:
         return "new"
     conflicts = job_config_conflicts(cfg, OmegaConf.load(saved_path))
     if conflicts:
-        kept = job_dir / RUN_OVERRIDES
-        if kept.is_file():  # Hydra has just rewritten the job's overrides.yaml with this job's
-            save_text_atomic(job_dir / ".hydra" / "overrides.yaml", kept.read_text())
+        restore_hydra_record(job_dir)
         raise RunDirConflict(
             f"{job_dir} already holds a run of another config (a different sweep in the same "
             "hydra.sweep.dir, or the same one with an override changed or left out?); nothing "
@@ -158,10 +162,20 @@ def sweep_job_state(cfg: DictConfig, job_dir: Path) -> str:
 
 def save_run_config(cfg: DictConfig, run_dir: Path) -> None:
     """The run's resolved config, written once (a resumed run keeps the original), and a copy of
-    its Hydra overrides (RUN_OVERRIDES) where Hydra wrote them into the run directory."""
+    Hydra's record of it (HYDRA_RECORD) where Hydra wrote one into the run directory."""
     path = run_dir / RUN_CONFIG
     if not path.exists():
         save_text_atomic(path, OmegaConf.to_yaml(cfg, resolve=True))
-        hydra_overrides = run_dir / ".hydra" / "overrides.yaml"
-        if hydra_overrides.is_file() and not (run_dir / RUN_OVERRIDES).exists():
-            save_text_atomic(run_dir / RUN_OVERRIDES, hydra_overrides.read_text())
+        for name in HYDRA_FILES:
+            written = run_dir / ".hydra" / name
+            if written.is_file() and not (run_dir / HYDRA_RECORD / name).exists():
+                save_text_atomic(run_dir / HYDRA_RECORD / name, written.read_text())
+
+
+def restore_hydra_record(run_dir: Path) -> None:
+    """Put back the .hydra/ files of the run `run_dir` holds, which Hydra has just rewritten for a
+    command that is refused there (runs from before this copy was kept: left as they are)."""
+    for name in HYDRA_FILES:
+        kept = run_dir / HYDRA_RECORD / name
+        if kept.is_file():
+            save_text_atomic(run_dir / ".hydra" / name, kept.read_text())
