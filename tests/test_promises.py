@@ -237,6 +237,39 @@ def test_sigterm_stops_after_the_running_step_with_a_checkpoint_at_that_step(
     assert "resume=" in out + err  # how to continue
 
 
+def test_ctrl_c_stops_a_sweep_after_the_running_step_and_the_same_command_continues_it(
+    commands, tiny_training, user_env, tmp_path
+):
+    """SIGINT (Ctrl-C) to a sweep: the running job stops after its step with its checkpoint
+    ("interrupted", not failed), no later job starts, exit 130; rerunning the command resumes it."""
+    log, cwd, sweep_dir = tmp_path / "steps.log", tmp_path / "cwd", tmp_path / "sweep"
+    cwd.mkdir()
+    args = ["-m", *tiny_training, "trainer.val_check_interval=300", "callbacks.checkpoint.every_n_train_steps=1000",
+            "model.num_quantizers=1,2", f"hydra.sweep.dir={sweep_dir}"]  # fmt: skip
+    proc = commands.popen(
+        "motion-rvq-train", *args, "trainer.max_steps=300", *with_step_log(log),
+        cwd=cwd, env={**os.environ, **user_env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        wait_until(lambda: len(step_log(log)) >= 3, proc, "three training steps")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=HANG)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err[-3000:]
+    metrics = json.loads((sweep_dir / "0" / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted" and metrics["step"] == max(step_log(log)) + 1 < 300
+    assert "SIGINT" in metrics["note"] and not (sweep_dir / "1").exists()
+    assert "stopped by SIGINT" in err and "rerun the same command to continue the sweep" in err
+    again = commands("motion-rvq-train", *args, f"trainer.max_steps={metrics['step'] + 2}", cwd=cwd)
+    assert "resuming the unfinished job" in again.stdout
+    for job in ("0", "1"):
+        done = json.loads((sweep_dir / job / "metrics.json").read_text())
+        assert done["status"] == "completed" and done["step"] == metrics["step"] + 2
+
+
 def test_a_run_killed_before_its_first_checkpoint_starts_over_with_resume(
     commands, tiny_training, user_env, tmp_path
 ):

@@ -149,15 +149,31 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
         sys.exit(1)
     if result["status"] == "interrupted":
-        print(
-            f"motion-rvq-train stopped by SIGTERM at step {result['step']}; checkpoint written; "
-            f"continue with: motion-rvq-train resume={run_dir}",
-            file=sys.stderr,
+        name = result.get("signal", "SIGTERM")
+        again = (
+            "rerun the same command to continue the sweep (completed jobs are skipped, this one resumes)"
+            if in_sweep
+            else f"continue with: motion-rvq-train resume={run_dir}"
         )
+        print(f"motion-rvq-train stopped by {name} at step {result['step']}; checkpoint written; {again}",
+              file=sys.stderr)  # fmt: skip
+        if name == "SIGINT" or (in_sweep and jobs_run_in_this_process()):
+            sys.exit(130 if name == "SIGINT" else 143)  # the sweep stops too: no job after this one
         return None
     if launched_as_rank_zero():
         print(_summary(result, run_dir, time.perf_counter() - start))
     return monitored_value(cfg, result)
+
+
+def jobs_run_in_this_process() -> bool:
+    """Whether Hydra's launcher runs the sweep's jobs one after another in this process (the
+    basic launcher), so that a signal meant for the sweep reaches the job that is running only."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return False
+    target = str(HydraConfig.get().launcher.get("_target_", ""))
+    return target.endswith("BasicLauncher")
 
 
 def may_record_failure(metrics_path: Path, error: Exception) -> bool:

@@ -347,10 +347,10 @@ class LastCheckpoint(L.Callback):
     batch off). Independent of validation, unlike a monitored ModelCheckpoint, which defers its
     saves until the monitored metric exists.
 
-    SIGTERM (what SLURM sends before preemption or at the time limit): the handler only notes
-    it; at the end of the batch that is running (after the rest of a running validation), the
-    checkpoint is written and `Preempted` is raised, which the entry point turns into a clean
-    exit. Under DDP the ranks agree on it each step (one all-reduce of a flag, read one step
+    SIGTERM (what SLURM sends before preemption or at the time limit) and SIGINT (Ctrl-C): the
+    handler only notes it; at the end of the batch that is running (after the rest of a running
+    validation), the checkpoint is written and `Preempted` is raised, which the entry point turns
+    into an "interrupted" run (a second Ctrl-C stops at once, as Python's KeyboardInterrupt). Under DDP the ranks agree on it each step (one all-reduce of a flag, read one step
     later so that the host never waits for the device), so they stop at the same step, the one
     after the next. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
     replaced for the duration of training.
@@ -360,23 +360,32 @@ class LastCheckpoint(L.Callback):
         self.path = Path(path)
         self.previous = self.path.with_name(PREVIOUS_CKPT)
         self.every = int(every_n_train_steps)
-        self.sigterm = False
+        self.sigterm = False  # a stop was asked for (SIGTERM or SIGINT): `signal_name` says which
+        self.signal_name = "SIGTERM"
         self.stopped_at: int | None = None
         self._old_handler: Any = None
+        self._old_int_handler: Any = None
         self._agreed: distributed.AgreedLater | None = None  # DDP: the ranks' flags, one step old
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._agreed = None
         if threading.current_thread() is threading.main_thread():
             self._old_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
+            self._old_int_handler = signal.signal(signal.SIGINT, self._on_sigterm)
 
     def _on_sigterm(self, signum: int, frame: Any) -> None:
+        if signum == signal.SIGINT and self.sigterm:  # Ctrl-C again: do not wait for the batch end
+            raise KeyboardInterrupt
         self.sigterm = True
+        self.signal_name = signal.Signals(signum).name
 
     def _restore_handler(self) -> None:
         if self._old_handler is not None:
             signal.signal(signal.SIGTERM, self._old_handler)
             self._old_handler = None
+        if self._old_int_handler is not None:
+            signal.signal(signal.SIGINT, self._old_int_handler)
+            self._old_int_handler = None
 
     def on_train_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._restore_handler()
@@ -407,7 +416,7 @@ class LastCheckpoint(L.Callback):
             self.save(trainer)
         if stop and not last:
             self.stopped_at = step
-            raise Preempted(f"SIGTERM: stopped at step {step} with {self.path} written")
+            raise Preempted(f"{self.signal_name}: stopped at step {step} with {self.path} written")
 
     def save(self, trainer: L.Trainer) -> None:
         """last.ckpt, keeping the one it replaces as previous.ckpt. At every moment last.ckpt is
@@ -419,8 +428,8 @@ class LastCheckpoint(L.Callback):
 
 
 class Preempted(SystemExit):
-    """Training stopped on SIGTERM after writing its checkpoint (a clean exit, code 0, like
-    Lightning's own SIGTERM exit)."""
+    """Training stopped on SIGTERM or SIGINT after writing its checkpoint (a clean exit, code 0,
+    like Lightning's own SIGTERM exit)."""
 
     def __init__(self, message: str) -> None:
         super().__init__(0)

@@ -180,15 +180,16 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
             except Preempted:
                 step = last_cb.stopped_at or trainer.global_step
+                name = last_cb.signal_name
                 if trainer.is_global_zero:
                     write_metrics(
                         metrics_path,
                         "interrupted",
                         step,
                         metrics_cb.collect(trainer),
-                        note="SIGTERM: stopped after writing checkpoints/last.ckpt; resume to continue",
+                        note=f"{name}: stopped after writing checkpoints/last.ckpt; resume to continue",
                     )
-                return {"status": "interrupted", "step": step}
+                return {"status": "interrupted", "step": step, "signal": name}
             if trainer.interrupted:
                 raise RuntimeError("training was interrupted")
             validated = getattr(trainer.lightning_module, "last_validated_step", None)
@@ -203,6 +204,12 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
+        if trainer is not None and trainer.interrupted and isinstance(e, (KeyboardInterrupt, SystemExit)):
+            # Ctrl-C outside the steps (setting up, a validation, twice), where Lightning exits
+            if rank_zero:
+                write_metrics(metrics_path, "interrupted", step, metrics,
+                              note="SIGINT: stopped; resume to continue from checkpoints/last.ckpt")  # fmt: skip
+            return {"status": "interrupted", "step": step, "signal": "SIGINT"}
         lost = None  # a rank that died or hung, said as users need it
         if trainer is not None:
             lost = lost_rank(e, step, trainer.world_size, trainer.global_rank, ddp_timeout(cfg), run_dir)
