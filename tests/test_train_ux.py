@@ -257,6 +257,25 @@ def test_swept_overrides_are_those_the_sweep_command_does_not_give_as_they_are()
     assert run_name(["data.data_dir=/a/../b"]) == "data.data_dir=_a_.._b"  # one directory, never a path
 
 
+def test_a_search_over_many_keys_names_its_runs_within_a_file_name(tmp_path):
+    """Eight swept floats spelled out run past the 255 bytes a file name may have: the run name
+    is cut, ends in a hash of the whole (two jobs never share a run), and TensorBoard writes there."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from motion_rvq.training.logging import RUN_NAME_BYTES, run_name
+
+    keys = ["optim.lr", "loss.global_weight", "loss.vel_weight", "loss.commit_weight", "model.decay",
+            "model.commitment_cost", "model.quantization_dropout", "optim.weight_decay"]  # fmt: skip
+    first = run_name([f"{k}=0.{i}00012345678901234" for i, k in enumerate(keys)])
+    second = run_name([f"{k}=0.{i}00012345678901235" for i, k in enumerate(keys)])
+    assert first != second and len(first.encode()) <= RUN_NAME_BYTES and first.startswith("optim.lr=0.0000")
+    assert first == run_name([f"{k}=0.{i}00012345678901234" for i, k in enumerate(keys)])
+    writer = SummaryWriter(str(tmp_path / first))
+    writer.add_scalar("train/loss", 1.0, 0)
+    writer.close()
+    assert list((tmp_path / first).glob("events.out.tfevents.*"))
+
+
 def test_table_hparams_order_and_group_choices():
     from motion_rvq.training.logging import flatten_config, table_hparams
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import struct
 import sys
@@ -134,13 +135,23 @@ def hydra_overrides() -> tuple[list[str], list[str]]:
     return job, swept_overrides(job, sweep)
 
 
+RUN_NAME_BYTES = 160  # a file name may have 255 bytes; TensorBoard's event file name follows it
+
+
 def run_name(swept: list[str]) -> str:
     """The TensorBoard run (sub-directory) of a sweep job: its swept overrides, e.g.
-    `model.num_quantizers=2` or `loss.vel_weight=1,loss.global_weight=0`; "" for a single run."""
+    `model.num_quantizers=2` or `loss.vel_weight=1,loss.global_weight=0`; "" for a single run.
+    A name longer than RUN_NAME_BYTES (a search over many keys) is cut there and ends in a hash
+    of the whole, so that two jobs never share a run (the HPARAMS tab has every value)."""
     name = ",".join(swept)
     for bad in ("/", "\\", "\0"):
         name = name.replace(bad, "_")
-    return name.lstrip(".")
+    name = name.lstrip(".")
+    if len(name.encode()) <= RUN_NAME_BYTES:
+        return name
+    digest = hashlib.sha1(name.encode()).hexdigest()[:10]
+    cut = name.encode()[: RUN_NAME_BYTES - len(digest) - 1].decode(errors="ignore")
+    return f"{cut}~{digest}"
 
 
 def tensorboard_version(root: Path, name: str, resuming: bool) -> str:
