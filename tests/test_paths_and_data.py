@@ -153,6 +153,21 @@ def trained(commands, tmp_path_factory) -> dict:
     return {"root": root, "data": data, "ckpt": ckpt, "cache": cache, "output": ran.stdout + ran.stderr}
 
 
+def test_a_relative_data_dir_is_kept_absolute_so_the_run_resumes_from_anywhere(commands, tmp_path):
+    import torch
+
+    here, elsewhere = tmp_path / "here", tmp_path / "elsewhere"
+    here.mkdir(), elsewhere.mkdir()
+    ran = commands("motion-rvq-train", *TRAIN, "data=synthetic", "data.data_dir=mydata", cwd=here)
+    (run,) = here.glob("outputs/*/*")
+    saved = (run / "config.yaml").read_text()
+    assert f"data_dir: {here / 'mydata'}\n" in saved, saved
+    state = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert state["hyper_parameters"]["data"]["data_dir"] == str(here / "mydata")
+    again = commands("motion-rvq-train", f"resume={run}", "trainer.max_steps=6", cwd=elsewhere)
+    assert json.loads((run / "metrics.json").read_text())["step"] == 6, ran.stderr + again.stderr
+
+
 def test_building_the_data_says_where_on_first_use(trained):
     assert f"building the synthetic data in {trained['data']} (first use)" in trained["output"]
     assert (trained["data"] / "builder.json").is_file()

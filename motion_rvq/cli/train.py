@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from motion_rvq.cli.common import CONFIG_DIR, report_failure
 from motion_rvq.config.checks import checked_hydra_main, validate_config
@@ -115,20 +115,22 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
     try:
         if cfg.get("resume"):
             cfg = resume_config(cfg, run_dir, overrides)
-        elif in_sweep:
-            state = sweep_job_state(cfg, run_dir)
-            if state == "completed":
-                print(f"motion-rvq-train: {run_dir} is already completed; skipped")
-                return monitored_value(cfg, read_job(run_dir, run_dir.name).metrics)
-            if state == "unfinished":
-                cfg.resume = str(run_dir)
-                print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
-        elif (run_dir / RUN_CONFIG).is_file() and not cfg.get("ckpt_path") and launched_as_rank_zero():
-            restore_hydra_record(run_dir)
-            raise ConfigError(
-                f"hydra.run.dir={run_dir} already holds a run ({RUN_CONFIG} there); nothing was changed: "
-                f"continue it with motion-rvq-train resume={run_dir}, or give another hydra.run.dir"
-            )
+        else:
+            absolute_data_dir(cfg)
+            if in_sweep:
+                state = sweep_job_state(cfg, run_dir)
+                if state == "completed":
+                    print(f"motion-rvq-train: {run_dir} is already completed; skipped")
+                    return monitored_value(cfg, read_job(run_dir, run_dir.name).metrics)
+                if state == "unfinished":
+                    cfg.resume = str(run_dir)
+                    print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
+            elif (run_dir / RUN_CONFIG).is_file() and not cfg.get("ckpt_path") and launched_as_rank_zero():
+                restore_hydra_record(run_dir)
+                raise ConfigError(
+                    f"hydra.run.dir={run_dir} already holds a run ({RUN_CONFIG} there); nothing was changed: "
+                    f"continue it with motion-rvq-train resume={run_dir}, or give another hydra.run.dir"
+                )
         validate_config(cfg)
         if launched_as_rank_zero():
             save_run_config(cfg, run_dir)
@@ -163,6 +165,15 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
     if launched_as_rank_zero():
         print(_summary(result, run_dir, time.perf_counter() - start))
     return monitored_value(cfg, result)
+
+
+def absolute_data_dir(cfg: DictConfig) -> None:
+    """A relative `data.data_dir` made absolute (from the directory the command runs in), as
+    config.yaml and the checkpoint keep it: resume, eval and tokenize then find the data from
+    anywhere."""
+    data_dir = OmegaConf.select(cfg, "data.data_dir")
+    if data_dir is not None and not Path(str(data_dir)).expanduser().is_absolute():
+        cfg.data.data_dir = str(Path(str(data_dir)).expanduser().absolute())
 
 
 def jobs_run_in_this_process() -> bool:
