@@ -203,10 +203,12 @@ def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
         "model.decay=0.9",
         "seed=1",
         "trainer.max_steps=99",
+        "debug=smoke",
         check=False,
     )
     assert proc.returncode != 0
     assert "model.num_embeddings: saved 32, given 64" in proc.stderr
+    assert "debug: a config group that sets keys across the config: it cannot change on resume" in proc.stderr
     assert "model.decay: saved 0.99, given 0.9" in proc.stderr
     assert "seed" not in proc.stderr.split("conflict", 1)[1]  # same value: no conflict
     assert "Traceback" not in proc.stderr

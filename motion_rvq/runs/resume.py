@@ -3,7 +3,7 @@ change), and a sweep job rerun by the same command (new, completed or unfinished
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -67,27 +67,44 @@ def _plain(value: Any) -> Any:
 
 def config_conflicts(cfg: DictConfig, saved: DictConfig, overrides: list[str]) -> list[str]:
     """'key: saved X, given Y' for each override (other than the resumable ones) whose value
-    differs between `cfg` and the `saved` config."""
+    differs between `cfg` and the `saved` config; a config group (`data=demo`) by the keys it
+    changes; a group that sets keys across the config (`debug=smoke`, `experiment=...`, neither
+    a key of the saved config nor of `cfg`) is a conflict as such: it cannot change on resume."""
     conflicts = []
     for key in override_keys(overrides):
         if key in RESUMABLE_OVERRIDES:
             continue
+        if "." not in key and key not in saved and key not in cfg:
+            conflicts.append(
+                f"{key}: a config group that sets keys across the config: it cannot change on resume"
+            )
+            continue
         new = _plain(OmegaConf.select(cfg, key, default=None))
         old = _plain(OmegaConf.select(saved, key, default=None))
-        if new != old:
+        if isinstance(new, dict) and isinstance(old, dict):
+            new_flat, old_flat = _flat_dict(new, f"{key}."), _flat_dict(old, f"{key}.")
+            conflicts += [
+                f"{k}: saved {old_flat.get(k, '(nothing)')!r}, given {new_flat.get(k, '(nothing)')!r}"
+                for k in sorted(set(new_flat) | set(old_flat))
+                if k not in RESUMABLE_OVERRIDES and new_flat.get(k) != old_flat.get(k)
+            ]
+        elif new != old:
             conflicts.append(f"{key}: saved {old!r}, given {new!r}")
     return conflicts
 
 
-def _flat(config: DictConfig) -> dict[str, Any]:
-    def walk(node: Any, prefix: str) -> Iterator[tuple[str, Any]]:
-        if isinstance(node, dict):
-            for key, value in node.items():
-                yield from walk(value, f"{prefix}{key}.")
-        else:
-            yield prefix[:-1], node
+def _flat_dict(node: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested dicts -> {"a.b": value} (lists are values)."""
+    if not isinstance(node, dict):
+        return {prefix[:-1]: node}
+    out: dict[str, Any] = {}
+    for key, value in node.items():
+        out.update(_flat_dict(value, f"{prefix}{key}."))
+    return out
 
-    return dict(walk(OmegaConf.to_container(config, resolve=True), ""))
+
+def _flat(config: DictConfig) -> dict[str, Any]:
+    return _flat_dict(OmegaConf.to_container(config, resolve=True))
 
 
 def _resumable(key: str) -> bool:
