@@ -318,6 +318,29 @@ def test_in_a_real_fit_a_non_finite_step_leaves_the_weights_and_optimizer_state_
         assert m.keys() == n.keys() and all(torch.equal(m[k], n[k]) for k in m)
 
 
+class OverflowingStatistics(L.Callback):
+    """After step 3 a BatchNorm's running variance overflows, as in a divergence whose loss is
+    still finite (a learning rate of 1e12): the next checkpoint (step 4) must not be written."""
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        if trainer.global_step == 3:
+            pl_module.model.encoder.blocks[1].norm.running_var.fill_(float("inf"))
+
+
+def test_a_model_state_gone_non_finite_stops_the_run_before_its_checkpoint(fit_with_callback, tmp_path):
+    from motion_rvq.training.guard import NonFiniteLossError
+
+    with pytest.raises(
+        NonFiniteLossError,
+        match=r"state is not finite at step 4 \(model\.encoder\.blocks\.1\.norm\.running_var\)",
+    ):
+        fit_with_callback(f"{__name__}.OverflowingStatistics", "trainer.max_steps=8",
+                          "callbacks.checkpoint.every_n_train_steps=2")  # fmt: skip
+    last = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert last["global_step"] == 2  # the good one before it, untouched
+    assert all(torch.isfinite(v).all() for v in last["state_dict"].values() if v.is_floating_point())
+
+
 def test_the_fused_adamw_skips_a_non_finite_step_on_the_device_and_the_check_names_it():
     from motion_rvq.training.guard import LossGuard, NonFiniteLossError
     from motion_rvq.training.module import adamw

@@ -32,6 +32,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from motion_rvq import disk_full, distributed
 from motion_rvq.atomic import atomic_write
 from motion_rvq.disk_full import NoSpaceLeft, checkpoint_bytes, is_disk_full
+from motion_rvq.training.guard import NonFiniteLossError, nonfinite_state
 
 CHECKPOINT_DIR = "checkpoints"
 LAST_CKPT = "last.ckpt"
@@ -117,6 +118,15 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     def save_checkpoint(
         self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None
     ) -> None:
+        bad = nonfinite_state(checkpoint.get("state_dict") or {})
+        if bad:  # a divergence the loss has not shown yet (it can stay finite while BatchNorm's
+            # running statistics overflow): stop before the checkpoint would replace a good one
+            shown = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+            raise NonFiniteLossError(
+                f"the model's state is not finite at step {checkpoint.get('global_step', '?')} ({shown}): the "
+                f"training diverged; {path} was not written, the checkpoints before it are untouched "
+                "(lower optim.lr or enable gradient clipping)"
+            )
         try:
             atomic_write(path, lambda f: torch.save(checkpoint, f))
         except (OSError, RuntimeError) as e:

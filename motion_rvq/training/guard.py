@@ -43,9 +43,18 @@ def nonfinite_error(step: int, parts: dict[str, Tensor]) -> NonFiniteLossError:
     bad = {k: v for k, v in values.items() if not math.isfinite(v)}
     where = ", ".join(f"{k}={v}" for k, v in bad.items()) if bad else "on another rank"
     return NonFiniteLossError(
-        f"training loss is not finite at step {step}: {where}"
-        " (the last good checkpoint is untouched; lower optim.lr or enable gradient clipping)"
+        f"training loss is not finite at step {step}: {where} (steps counted from 0, as TensorBoard shows"
+        " them; no checkpoint is written after it; lower optim.lr or enable gradient clipping)"
     )
+
+
+def nonfinite_state(state: dict[str, Any]) -> list[str]:
+    """The floating-point tensors of a state_dict that hold NaN or Inf (one host read for all)."""
+    names = [k for k, v in state.items() if isinstance(v, Tensor) and v.is_floating_point() and v.numel()]
+    if not names:
+        return []
+    finite = torch.stack([torch.isfinite(state[k]).all() for k in names]).tolist()
+    return [k for k, ok in zip(names, finite, strict=True) if not ok]
 
 
 class LossGuard:

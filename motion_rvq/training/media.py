@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import lightning as L
 import numpy as np
 import torch
@@ -53,6 +55,12 @@ class ValidationMedia(L.Callback):
                 for i in shown
             ]
             skeleton = str(getattr(pl_module, "hparams", {}).get("skeleton", "smpl22"))
+            if not all(np.isfinite(joints).all() for joints in rec):  # a diverging run: nothing to draw
+                warnings.warn(
+                    f"val/skeletons at step {step}: the reconstruction is not finite; no picture",
+                    stacklevel=1,
+                )
+                return
             with torch.no_grad():
                 image = draw_comparison(gt, rec, skeleton=skeleton, names=list(names)[: len(gt)])
             writer.add_image("val/skeletons", image, step, dataformats="HWC")
