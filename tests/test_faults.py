@@ -20,13 +20,8 @@ from shared_runs import SMOKE_EVERY, copy_run
 from motion_rvq.cli.common import CONFIG_DIR
 from motion_rvq.config.checks import check_overrides, validate_config
 from motion_rvq.config.schema import ConfigError
-from motion_rvq.training.checkpoints import (
-    CheckpointError,
-    check_compatible,
-    choose_resume_checkpoint,
-    incompatibilities,
-    load_checkpoint,
-)
+from motion_rvq.training.checkpoints import CheckpointError, load_checkpoint
+from motion_rvq.training.resuming import check_compatible, choose_resume_checkpoint, incompatibilities
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -90,6 +85,7 @@ def test_each_model_key_out_of_range_is_named_with_its_value(composed, override,
         ("optim.schedule=linear", "optim.schedule='linear': expected one of constant, cosine, step"),
         ("loss.vel_weight=-1", "loss.vel_weight=-1"),
         ("trainer.max_steps=abc", "trainer.max_steps='abc': expected an integer >= -1"),
+        ("trainer.max_steps=0", "trainer.max_steps=0: expected a step count >= 1"),
         ("trainer.precision=fp8", "trainer.precision='fp8'"),
         ("data.batch_size=0", "data.batch_size=0: expected an integer >= 1"),
         ("data.mode=clips", "data.mode='clips'"),

@@ -318,6 +318,16 @@ def test_in_a_real_fit_a_non_finite_step_leaves_the_weights_and_optimizer_state_
         assert m.keys() == n.keys() and all(torch.equal(m[k], n[k]) for k in m)
 
 
+def test_a_monitor_the_run_does_not_log_stops_it_at_the_first_validation(fit_with_callback):
+    from motion_rvq.config.schema import ConfigError
+
+    with pytest.raises(
+        ConfigError, match=r"monitor='val/mpjpe': this run logs no such metric.*val/mpjpe_mm,"
+    ):
+        fit_with_callback("lightning.pytorch.callbacks.Callback", "trainer.max_steps=2",
+                          "callbacks.checkpoint.monitor=val/mpjpe")  # fmt: skip
+
+
 class OverflowingStatistics(L.Callback):
     """After step 3 a BatchNorm's running variance overflows, as in a divergence whose loss is
     still finite (a learning rate of 1e12): the next checkpoint (step 4) must not be written."""

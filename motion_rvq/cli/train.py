@@ -41,7 +41,6 @@ from motion_rvq.training.checkpoints import (
     CheckpointError,
     NoSpaceLeft,
     last_checkpoint,
-    pick_resume_checkpoint,
 )
 from motion_rvq.training.fit import (
     METRICS_FILE,
@@ -50,6 +49,7 @@ from motion_rvq.training.fit import (
     record_failure,
     run_training,
 )
+from motion_rvq.training.resuming import pick_resume_checkpoint
 
 
 def _duration(seconds: float) -> str:

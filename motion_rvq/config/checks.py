@@ -67,6 +67,8 @@ def _check_trainer(trainer: dict[str, Any]) -> None:
     schema.at_least(-1, optional=True)("trainer.max_epochs", epochs)
     if steps == -1 and epochs in (None, -1):
         schema.fail("trainer.max_steps", steps, "expected a step count (or set trainer.max_epochs)")
+    if steps == 0:
+        schema.fail("trainer.max_steps", steps, "expected a step count >= 1 (or -1 with trainer.max_epochs)")
     precisions = [value for literal in get_args(_PRECISION_INPUT) for value in get_args(literal)]
     interval = "expected training batches (an integer >= 1) or an epoch fraction in (0, 1]"
     checks = {  # for the keys given, in this order

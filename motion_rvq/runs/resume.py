@@ -19,7 +19,7 @@ from motion_rvq.training.checkpoints import last_checkpoint
 # here by its first session: Hydra rewrites those files for every command started there, also
 # one refused for another config, which puts them back (`restore_hydra_record`)
 HYDRA_RECORD = Path(".hydra") / "run"
-HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")
+HYDRA_FILES = (RUN_CONFIG, "hydra.yaml", "overrides.yaml")  # Hydra's config.yaml: the same name
 WHERE_NOT_WHAT = ("paths.", "hydra.")  # config keys that say where a run is, not what it trains
 RESUMABLE_OVERRIDES = (
     "trainer.max_steps",

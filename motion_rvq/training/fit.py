@@ -44,19 +44,21 @@ from motion_rvq.training.checkpoints import (
     NoSpaceLeft,
     Preempted,
     best_checkpoint,
-    check_compatible,
-    checkpoint_step,
     last_checkpoint,
     load_checkpoint,
     no_space_left,
-    remove_partial_writes,
-    resume_checkpoint,
     save_best_if_none,
-    saved_step,
 )
 from motion_rvq.training.logging import make_progress_bar, quiet_lightning_tips, run_logger
 from motion_rvq.training.media import ValidationMedia
 from motion_rvq.training.module import RVQVAEModule
+from motion_rvq.training.resuming import (
+    check_compatible,
+    checkpoint_step,
+    remove_partial_writes,
+    resume_checkpoint,
+    saved_step,
+)
 
 METRICS_FILE = "metrics.json"
 TRAIN_SPLIT_KEY = "train_split/mpjpe_mm"
