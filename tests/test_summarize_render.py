@@ -234,3 +234,7 @@ def test_ground_truth_beside_reconstruction_and_decoded_tokens(smoke_sweep, data
         == 0
     )
     assert gif_frames(out) == tokens.shape[1] * tokenizer.downsampling_ratio
+    tok_args = ["--tokens", str(tmp_path / "tok.npy"), "--ckpt", str(ckpt), "--no-mp4"]
+    assert render_main([*tok_args, "--length", "15", "--out", str(out)]) == 0
+    assert gif_frames(out) == 15  # the motion's frames, index.json's length: not the decoded padding
+    assert render_main([*tok_args, "--length", "17", "--out", str(out)]) == 2

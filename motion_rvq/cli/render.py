@@ -139,6 +139,12 @@ def gather_motions(args: argparse.Namespace) -> tuple[list[np.ndarray], list[str
             raise RenderInputError(
                 f"--tokens {args.tokens}: cannot be decoded by --ckpt {args.ckpt} ({exc})"
             ) from None
+        if args.length is not None:  # the motion's frames (index.json's lengths): the rest is padding
+            if not 1 <= args.length <= len(features):
+                raise RenderInputError(
+                    f"--length {args.length}: expected 1..{len(features)} (the frames these tokens decode to)"
+                )
+            features = features[: args.length]
         joints = features_to_joints(check_features(features, f"decoded --tokens {args.tokens}"))
         return [joints], [f"decoded ({tokens.shape[0]} layers)"], _tokenizer_fps(tokenizer)
     if source == "features":
@@ -187,6 +193,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--joints", type=Path, help="(T, J, 3) joint positions .npy, Y up")
     parser.add_argument("--tokens", type=Path, help="(num_quantizers, n) tokens .npy of motion-rvq-tokenize")
     parser.add_argument("--ckpt", type=Path, help="a motion-rvq-train checkpoint (decode / reconstruct)")
+    parser.add_argument(
+        "--length",
+        type=int,
+        help="with --tokens: the motion's frames (index.json's lengths; default all decoded)",
+    )
     parser.add_argument("--data-dir", type=Path, help="a dataset directory (with --name)")
     parser.add_argument("--name", help="a motion name in DATA_DIR/new_joint_vecs/")
     parser.add_argument("--out", type=Path, required=True, help="output .gif (an .mp4 is written beside it)")

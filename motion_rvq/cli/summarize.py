@@ -10,7 +10,7 @@ python -m motion_rvq.summarize SWEEP_DIR --quiet
 
 Writes SWEEP_DIR/summary.csv (every override and metric), SWEEP_DIR/summary.md (the swept
 parameters and the main metrics, failed jobs marked), and PNG plots: `mpjpe_vs_<param>.png`
-for each swept parameter and `rate_distortion.png` (MPJPE against the number of layers).
+for each swept parameter and `rate_distortion.png` (MPJPE against the bits per second of the first k layers).
 """
 
 from __future__ import annotations

@@ -343,8 +343,13 @@ class Search:
             f"search {self.sweep_dir}: {finished} of {self.n_trials} trials finished, {failed} failed"
             + (f"; stopped: {self.stopped}" if self.stopped else "")
         )
+        if failed and not self.stopped:
+            print(
+                f"  failed trials count toward n_trials ({self.n_trials}): the same command asks no more; "
+                "a larger hydra.sweeper.n_trials asks new ones"
+            )
         if not self.study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
-            print(f"  no trial completed; see {self.sweep_dir}/<trial>/metrics.json and error.log")
+            print(f"  no trial completed; see {self.sweep_dir}/<trial>/metrics.json (and error.log, if any)")
             return
         best = self.study.best_trial
         command = self.best_command(best)

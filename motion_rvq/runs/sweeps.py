@@ -149,7 +149,8 @@ class SweepStatus(Callback):
         )
         if failed:
             print(
-                f"  see {sweep_dir}/<job>/metrics.json and error.log; rerun the same command to resume",
+                f"  see {sweep_dir}/<job>/metrics.json (and error.log, for errors other than a bad config); "
+                "rerun the same command to resume",
                 file=sys.stderr,
             )
             sys.exit(1)
