@@ -172,6 +172,18 @@ def test_resume_continues_in_the_run_dir_with_its_saved_config(smoke_run, comman
     assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
 
 
+def test_a_copied_run_dir_resumes_with_its_best_checkpoint_record(smoke_run, commands, tmp_path):
+    """ModelCheckpoint drops its record where the directory moved: the resumed copy would keep the
+    old best beside a new one, and compare the next validations with nothing."""
+    run = copy_run(smoke_run[1], tmp_path / "copy")
+    assert len(glob.glob(str(run / "checkpoints" / "best-*.ckpt"))) == 1
+    commands("motion-rvq-train", f"resume={run}", "trainer.max_steps=12", "callbacks.progress_bar=none")
+    best = glob.glob(str(run / "checkpoints" / "best-*.ckpt"))
+    assert len(best) == 1, best  # save_top_k=1 over the whole run, the copy's own files
+    (record,) = [v for k, v in state(run)["callbacks"].items() if k.startswith("ModelCheckpoint")]
+    assert record["dirpath"] == str(run / "checkpoints") and record["best_model_path"] == best[0]
+
+
 @pytest.mark.slow
 def test_a_run_killed_after_its_last_checkpoint_resumes_with_its_training_figures(
     smoke_run, commands, tmp_path

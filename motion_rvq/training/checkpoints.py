@@ -160,6 +160,28 @@ class BestCheckpoint(L.pytorch.callbacks.ModelCheckpoint):
                 f"checkpoint could be chosen; expected one of {', '.join(logged)}"
             )
 
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """A run directory moved or copied before it resumes: the record's paths are moved with it
+        (ModelCheckpoint would drop the best score and keep a worse checkpoint beside the best)."""
+        old, new = state_dict.get("dirpath"), self.dirpath
+        if old and new and old != new:
+
+            def moved(path: Any) -> Any:
+                if isinstance(path, str) and path and Path(path).parent == Path(old):
+                    return str(Path(new) / Path(path).name)
+                return path
+
+            state_dict = {
+                **state_dict,
+                "dirpath": new,
+                "best_k_models": {moved(k): v for k, v in (state_dict.get("best_k_models") or {}).items()},
+                **{
+                    k: moved(state_dict.get(k))
+                    for k in ("best_model_path", "kth_best_model_path", "last_model_path")
+                },
+            }
+        super().load_state_dict(state_dict)
+
     @property
     def state_key(self) -> str:
         """ModelCheckpoint's own key, so that checkpoints written before this class resume alike."""
