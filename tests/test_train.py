@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import glob
 import json
+import os
+import signal
+import time
 from pathlib import Path
 from typing import ClassVar
 
@@ -338,6 +341,37 @@ def test_a_monitor_the_run_does_not_log_stops_it_at_the_first_validation(fit_wit
     ):
         fit_with_callback("lightning.pytorch.callbacks.Callback", "trainer.max_steps=2",
                           "callbacks.checkpoint.monitor=val/mpjpe")  # fmt: skip
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_in_the_final_figures_leaves_a_complete_run_saying_what_is_missing(
+    monkeypatch, tmp_path, signum
+):
+    """The run is complete; SIGTERM (which would kill the process) or Ctrl-C while the train-split
+    figure is computed cuts only that short, and metrics.json says so and how to get it."""
+    from omegaconf import OmegaConf
+
+    from motion_rvq.training import fit
+
+    def interrupted(cfg, run_dir):
+        os.kill(os.getpid(), signum)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("the signal was not handled")
+
+    monkeypatch.setattr(fit, "final_split_figures", interrupted)
+    (tmp_path / "metrics.json").write_text(json.dumps({"status": "completed", "step": 3}))
+    before = {sig: signal.signal(sig, default) for sig, default in  # as in a user's shell (not pytest's)
+              ((signal.SIGTERM, signal.SIG_DFL), (signal.SIGINT, signal.default_int_handler))}  # fmt: skip
+    try:
+        result = fit.add_final_figures(OmegaConf.create({}), tmp_path, {"status": "completed", "step": 3})
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # put back
+    finally:
+        for sig, handler in before.items():
+            signal.signal(sig, handler)
+    name = signal.Signals(signum).name
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert result["signal"] == name and saved["status"] == "completed" and saved["step"] == 3
+    assert saved["note"].startswith(f"{name}: the final figures were not computed; motion-rvq-train resume=")
 
 
 class OverflowingStatistics(L.Callback):

@@ -45,9 +45,11 @@ from motion_rvq.training.checkpoints import (
 from motion_rvq.training.fit import (
     METRICS_FILE,
     TRAIN_SPLIT_KEY,
+    SignalStop,
     add_final_figures,
     record_failure,
     run_training,
+    stop_on_signal,
 )
 from motion_rvq.training.resuming import pick_resume_checkpoint
 
@@ -134,7 +136,12 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         validate_config(cfg)
         if launched_as_rank_zero():
             save_run_config(cfg, run_dir)
-        result = add_final_figures(cfg, run_dir, run_training(cfg, run_dir))
+        with stop_on_signal():  # a stop outside the training steps is recorded too
+            result = add_final_figures(cfg, run_dir, run_training(cfg, run_dir))
+    except SignalStop as e:  # before training began: nothing to continue
+        print(f"motion-rvq-train stopped by {e} before training started", file=sys.stderr)
+        stop_the_sweep_on(str(e), in_sweep)
+        return None
     except RunDirConflict as e:  # stop the whole sweep: every job would meet another run's files
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
@@ -157,14 +164,24 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             if in_sweep
             else f"continue with: motion-rvq-train resume={run_dir}"
         )
-        print(f"motion-rvq-train stopped by {name} at step {result['step']}; checkpoint written; {again}",
+        written = "checkpoint written" if result.get("checkpoint_written") else "its last checkpoint kept"
+        print(f"motion-rvq-train stopped by {name} at step {result['step']}; {written}; {again}",
               file=sys.stderr)  # fmt: skip
-        if name == "SIGINT" or (in_sweep and jobs_run_in_this_process()):
-            sys.exit(130 if name == "SIGINT" else 143)  # the sweep stops too: no job after this one
+        stop_the_sweep_on(name, in_sweep)
         return None
     if launched_as_rank_zero():
         print(_summary(result, run_dir, time.perf_counter() - start))
+    if result.get("signal"):  # in the final figures: the run is complete, the figures cut short
+        print(f"motion-rvq-train: {result['note']}", file=sys.stderr)
+        stop_the_sweep_on(result["signal"], in_sweep)
     return monitored_value(cfg, result)
+
+
+def stop_the_sweep_on(name: str, in_sweep: bool) -> None:
+    """Exit where `name` (SIGINT, SIGTERM) means to stop everything: Ctrl-C always; SIGTERM in a
+    sweep whose jobs run in this process (no later job may start)."""
+    if name == "SIGINT" or (in_sweep and jobs_run_in_this_process()):
+        sys.exit(130 if name == "SIGINT" else 143)
 
 
 def absolute_data_dir(cfg: DictConfig) -> None:

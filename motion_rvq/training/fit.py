@@ -3,9 +3,13 @@ Trainer from a composed config, fit, and write the run's results (metrics.json).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import json
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -191,7 +195,7 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                         metrics_cb.collect(trainer),
                         note=f"{name}: stopped after writing checkpoints/last.ckpt; resume to continue",
                     )
-                return {"status": "interrupted", "step": step, "signal": name}
+                return {"status": "interrupted", "step": step, "signal": name, "checkpoint_written": True}
             if trainer.interrupted:
                 raise RuntimeError("training was interrupted")
             validated = getattr(trainer.lightning_module, "last_validated_step", None)
@@ -206,6 +210,11 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
+        if isinstance(e, SignalStop):  # outside the training steps (setting up, a validation)
+            if rank_zero:
+                write_metrics(metrics_path, "interrupted", step, metrics,
+                              note=f"{e}: stopped; resume to continue from the last checkpoint")  # fmt: skip
+            return {"status": "interrupted", "step": step, "signal": str(e)}
         if trainer is not None and trainer.interrupted and isinstance(e, (KeyboardInterrupt, SystemExit)):
             # Ctrl-C outside the steps (setting up, a validation, twice), where Lightning exits
             if rank_zero:
@@ -269,12 +278,46 @@ def final_split_figures(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     return figures
 
 
+class SignalStop(Exception):
+    """SIGTERM or SIGINT arrived where the run does no more than compute figures."""
+
+
+@contextlib.contextmanager
+def stop_on_signal() -> Iterator[None]:
+    """Within it SIGTERM and SIGINT raise SignalStop (named so), where the default would kill the
+    process (SIGTERM) or raise KeyboardInterrupt past the run's record (SIGINT); a handler that
+    another party installed (submitit's, a user's) is left as it is."""
+
+    def stop(signum: int, frame: Any) -> None:
+        raise SignalStop(signal.Signals(signum).name)
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    defaults = {signal.SIGTERM: signal.SIG_DFL, signal.SIGINT: signal.default_int_handler}
+    old = {
+        sig: signal.signal(sig, stop) for sig, default in defaults.items() if signal.getsignal(sig) is default
+    }
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def add_final_figures(cfg: DictConfig, run_dir: Path, result: dict[str, Any]) -> dict[str, Any]:
     """`result` with `final_split_figures`, also written into the run's metrics.json."""
     if result.get("status") != "completed" or not launched_as_rank_zero():
         return result
-    figures = final_split_figures(cfg, run_dir)
     path = run_dir / METRICS_FILE
+    try:
+        with stop_on_signal():
+            figures = final_split_figures(cfg, run_dir)
+    except SignalStop as e:  # the run is complete; only these figures are cut short
+        note = f"{e}: the final figures were not computed; motion-rvq-train resume={run_dir} computes them"
+        saved = json.loads(path.read_text()) if path.is_file() else {}
+        save_json_atomic(path, {**saved, "note": note})
+        return {**result, "note": note, "signal": str(e)}
     saved = json.loads(path.read_text()) if path.is_file() else {}
     save_json_atomic(path, {**saved, **figures})
     return {**result, **figures}
