@@ -145,6 +145,16 @@ def test_known_overrides_and_sweeps_pass_the_command_line_check():
         assert check_overrides(CONFIG_DIR, "train", argv) is None, argv
 
 
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="a GPU is visible")
+def test_a_gpu_asked_for_where_there_is_none_is_named_by_its_key(composed, tmp_path):
+    from motion_rvq.training.fit import run_training
+
+    with pytest.raises(
+        ConfigError, match=r"^trainer.accelerator='gpu': no CUDA GPU is visible on this machine"
+    ):
+        run_training(composed("debug=smoke", "trainer=gpu"), tmp_path)
+
+
 def test_a_bad_config_exits_before_training_with_one_line(commands):
     proc, unknown = commands.together(
         ("motion-rvq-train", "data=synthetic", "model.num_quantizers=0"),

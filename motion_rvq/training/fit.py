@@ -16,12 +16,13 @@ from typing import Any
 
 import lightning as L
 import numpy as np
+import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
 from motion_rvq.atomic import save_json_atomic
 from motion_rvq.config.checks import validate_config
-from motion_rvq.config.schema import EvaluatorConfig, build
+from motion_rvq.config.schema import ConfigError, EvaluatorConfig, build
 from motion_rvq.evaluator import evaluator_files, load_evaluator
 from motion_rvq.inference import load_tokenizer, resolve_device
 from motion_rvq.metrics import bits_per_second
@@ -107,7 +108,14 @@ def ddp_timeout(cfg: DictConfig) -> timedelta:
 
 def trainer_arguments(cfg: DictConfig) -> dict[str, Any]:
     """`cfg.trainer` as Lightning Trainer arguments, a DDP strategy (ddp, ddp_spawn, ...) built
-    with the process-group timeout `ddp_timeout`."""
+    with the process-group timeout `ddp_timeout`. A GPU asked for where none is visible is a
+    ConfigError naming the key (Lightning's own error names no key)."""
+    accelerator = str(OmegaConf.select(cfg, "trainer.accelerator", default="auto"))
+    if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        raise ConfigError(
+            f"trainer.accelerator={accelerator!r}: no CUDA GPU is visible on this machine "
+            "(trainer=cpu, or trainer.accelerator=cpu, runs here)"
+        )
     return with_timeout(OmegaConf.to_container(cfg.trainer, resolve=True), ddp_timeout(cfg))
 
 
