@@ -60,8 +60,18 @@ class MetricsJson(L.Callback):
 
     def state_dict(self) -> dict[str, Any]:
         # in the checkpoint: a run resumed at its last step (killed in its final validation)
-        # trains no step that would give them again, and its metrics.json still has them
-        return {"train_metrics": scalar_metrics(self.train_metrics, ("train/",))}
+        # trains no step that would give them again, and its metrics.json still has them; read
+        # back in one piece, as the checkpoint reads the weights anyway
+        tensors = {
+            k: v for k, v in self.train_metrics.items() if isinstance(v, torch.Tensor) and v.numel() == 1
+        }
+        values = (
+            torch.stack([v.detach().reshape(()).double() for v in tensors.values()]).tolist()
+            if tensors
+            else []
+        )
+        read = {**self.train_metrics, **dict(zip(tensors, values, strict=True))}
+        return {"train_metrics": scalar_metrics(read, ("train/",))}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.train_metrics = dict(state_dict.get("train_metrics") or {})
