@@ -70,8 +70,28 @@ def test_a_smoke_training_writes_checkpoints_tensorboard_and_metrics(smoke_run):
     assert "val/mpjpe_mm" in out and str(run / "checkpoints") in out and str(run / "tensorboard") in out
 
 
+def session_ends(run_dir: Path) -> list[str]:
+    """The HPARAMS session-end statuses in a run's TensorBoard event files, in writing order."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from tensorboard.plugins.hparams import api_pb2, metadata
+
+    ends = []
+    for path in sorted(glob.glob(str(run_dir / "tensorboard" / "events.out.tfevents.*"))):
+        acc = EventAccumulator(path)
+        acc.Reload()
+        try:
+            content = acc.PluginTagToContent("hparams")
+        except KeyError:  # no hparams in this event file
+            content = {}
+        if metadata.SESSION_END_INFO_TAG in content:
+            end = metadata.parse_session_end_info_plugin_data(content[metadata.SESSION_END_INFO_TAG])
+            ends.append(api_pb2.Status.Name(end.status))
+    return ends
+
+
 def test_tensorboard_has_every_fixed_tag_histograms_image_and_hparams(smoke_run):
     _, run = smoke_run
+    assert session_ends(run) == ["STATUS_SUCCESS"]
     scalars, images, histograms, hparams = scalar_tags(run)
     need = {
         "train/loss",
@@ -289,6 +309,7 @@ def test_a_non_finite_loss_stops_training_naming_the_step_and_term(train, log_ev
     ckpt = state(run)  # the last good checkpoint loads
     assert ckpt["global_step"] == 1  # the model after step 0's update: none later was written
     assert all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+    assert session_ends(run) == ["STATUS_FAILURE"]  # the HPARAMS tab, where a sweep's jobs compare
 
 
 class PoisonedBatch(L.Callback):

@@ -368,7 +368,7 @@ def test_log_records_print_above_a_live_rich_bar(capsys):
     from rich.console import Console
     from rich.progress import Progress
 
-    from motion_rvq.training.logging import LogsAboveBar
+    from motion_rvq.training.progress import LogsAboveBar
 
     log = logging.getLogger("motion_rvq.test_bar")
     handler = logging.StreamHandler(sys.stdout)  # as Hydra's console handler: the stream it was given
@@ -474,8 +474,8 @@ def test_the_tqdm_bar_shows_the_training_loss(tmp_path, compose, capfd):
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
-    from motion_rvq.training.logging import make_progress_bar
     from motion_rvq.training.module import RVQVAEModule
+    from motion_rvq.training.progress import make_progress_bar
 
     cfg = compose("train", *SMOKE, outside_run=True)
     bar = make_progress_bar("tqdm")

@@ -54,9 +54,10 @@ from motion_rvq.training.checkpoints import (
     no_space_left,
     save_best_if_none,
 )
-from motion_rvq.training.logging import make_progress_bar, quiet_lightning_tips, run_logger
+from motion_rvq.training.logging import quiet_lightning_tips, run_logger
 from motion_rvq.training.media import ValidationMedia
 from motion_rvq.training.module import RVQVAEModule
+from motion_rvq.training.progress import make_progress_bar
 from motion_rvq.training.resuming import (
     check_compatible,
     checkpoint_step,
@@ -223,8 +224,8 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 write_metrics(metrics_path, "interrupted", step, metrics,
                               note=f"{e}: stopped; resume to continue from the last checkpoint")  # fmt: skip
             return {"status": "interrupted", "step": step, "signal": str(e)}
-        if trainer is not None and trainer.interrupted and isinstance(e, (KeyboardInterrupt, SystemExit)):
-            # Ctrl-C outside the steps (setting up, a validation, twice), where Lightning exits
+        if ctrl_c(e):  # outside the steps (setting up, a validation, twice), where Lightning exits
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # Lightning left it ignored
             if rank_zero:
                 write_metrics(metrics_path, "interrupted", step, metrics,
                               note="SIGINT: stopped; resume to continue from checkpoints/last.ckpt")  # fmt: skip
@@ -238,6 +239,14 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         if lost is not None:
             raise lost from e
         raise
+
+
+def ctrl_c(error: BaseException) -> bool:
+    """Whether `error` is Ctrl-C: a KeyboardInterrupt, or the exit Lightning makes of one (code 1,
+    SIGINT left ignored for its shutdown)."""
+    if isinstance(error, KeyboardInterrupt):
+        return True
+    return type(error) is SystemExit and error.code == 1 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
 
 
 def record_failure(
