@@ -252,6 +252,8 @@ def quiet_lightning_tips() -> None:
     warnings.filterwarnings(
         "ignore", message=".*overridden `on_before_batch_transfer` in `LightningModule`.*"
     )
+    # a resumed run writes into its own checkpoints/ (a new run into a used directory is refused)
+    warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not empty.*")
 
 
 def _event_records(f: BinaryIO) -> Iterator[tuple[bytes, Any]]:
