@@ -230,7 +230,8 @@ def _refuse_foreign_directory(data_dir: Path) -> None:
     if data_dir.is_dir() and read_manifest(data_dir) is None and any(data_dir.iterdir()):
         raise FileExistsError(
             f"{data_dir} exists, is not empty and has no {MANIFEST}: it was not written by a dataset "
-            "builder, so it is left alone. Point data.data_dir at an empty or new directory, or "
+            "builder, so it is left alone. If it is your data in HumanML3D's layout, name its kind "
+            "(data=humanml3d or data=kit); else point data.data_dir at an empty or new directory, or "
             "remove this one to have it built."
         )
 
