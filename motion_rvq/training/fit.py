@@ -109,19 +109,24 @@ def ddp_timeout(cfg: DictConfig) -> timedelta:
 
 def trainer_arguments(cfg: DictConfig) -> dict[str, Any]:
     """`cfg.trainer` as Lightning Trainer arguments, a DDP strategy (ddp, ddp_spawn, ...) built
-    with the process-group timeout `ddp_timeout`. A GPU asked for where none is visible is a
-    ConfigError naming the key (Lightning's own error names no key)."""
+    with the process-group timeout `ddp_timeout`."""
+    return with_timeout(OmegaConf.to_container(cfg.trainer, resolve=True), ddp_timeout(cfg))
+
+
+def check_accelerator(cfg: DictConfig) -> None:
+    """A GPU asked for where none is visible: a ConfigError naming the key, before anything is
+    built (Lightning's own error names none)."""
     accelerator = str(OmegaConf.select(cfg, "trainer.accelerator", default="auto"))
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
         raise ConfigError(
             f"trainer.accelerator={accelerator!r}: no CUDA GPU is visible on this machine "
             "(trainer=cpu, or trainer.accelerator=cpu, runs here)"
         )
-    return with_timeout(OmegaConf.to_container(cfg.trainer, resolve=True), ddp_timeout(cfg))
 
 
 def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     """Train as `cfg` says, in `run_dir`; returns the final metrics (also in metrics.json)."""
+    check_accelerator(cfg)
     quiet_lightning_tips()
     keep_freed_memory()
     run_dir = Path(run_dir)
