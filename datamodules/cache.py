@@ -125,6 +125,12 @@ def build_cached(
     with this module and `motion_rvq.features`. Returns the absolute `data_dir`.
     """
     data_dir = Path(data_dir).expanduser().absolute()
+    if data_dir.is_symlink():  # a dataset kept on another disk: built where the link leads
+        data_dir = data_dir.resolve()
+    if data_dir.exists() and not data_dir.is_dir():
+        raise FileExistsError(
+            f"{data_dir} is a file: expected a directory (new, empty, or a build of this builder)"
+        )
     expected = expected_manifest(builder, version, params, source_fingerprint, code_files)
     if is_complete(data_dir, expected):
         return data_dir
@@ -132,7 +138,7 @@ def build_cached(
     with _exclusive_lock(lock_path(data_dir)):
         if is_complete(data_dir, expected):  # another process built it while we waited
             return data_dir
-        _refuse_foreign_directory(data_dir)
+        _refuse_foreign_directory(data_dir, builder)
         _remove_leftovers(data_dir)
         log.info("building the %s data in %s (%s)", builder, data_dir, _why_building(data_dir))
         staging = Path(tempfile.mkdtemp(prefix=f".{data_dir.name}.tmp-", dir=data_dir.parent))
@@ -225,9 +231,37 @@ def _exclusive_lock(path: Path) -> Iterator[None]:
                 fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
-def _refuse_foreign_directory(data_dir: Path) -> None:
-    """Raise if `data_dir` holds files that no builder wrote: they are someone's data."""
-    if data_dir.is_dir() and read_manifest(data_dir) is None and any(data_dir.iterdir()):
+# what write_motion_set writes at the top of a build (its extra files are *.json)
+BUILT_ENTRIES = {FEATURES_DIR, JOINTS_DIR, "Mean.npy", "Std.npy", MANIFEST,
+                 *(f"{split}.txt" for split in (*SPLITS, "train_val", "all"))}  # fmt: skip
+# how a build by another builder is trained on (its data config names no builder)
+TRAIN_ON = {"prepare": "data=humanml3d (data=kit for a kit21 build)"}
+
+
+def _refuse_foreign_directory(data_dir: Path, builder: str) -> None:
+    """Raise if `data_dir` is not a directory this build may replace: one holding files that no
+    builder wrote (someone's data), another builder's build (a prepared dataset met by
+    data=demo, say), or a build with files added since (a rebuild replaces it whole, so they
+    would be lost)."""
+    manifest = read_manifest(data_dir) if data_dir.is_dir() else None
+    if manifest is not None and manifest.get("builder") != builder:
+        other = manifest.get("builder")
+        hint = f"to train on it, give {TRAIN_ON[other]}" if other in TRAIN_ON else "choose another directory"
+        raise FileExistsError(
+            f"{data_dir} holds the {other} builder's data (its {MANIFEST}), not the {builder} builder's: "
+            f"it is left alone; {hint}"
+        )
+    if manifest is not None:
+        added = sorted(
+            p.name for p in data_dir.iterdir() if p.name not in BUILT_ENTRIES and p.suffix != ".json"
+        )
+        if added:
+            raise FileExistsError(
+                f"{data_dir} holds files its build did not write ({', '.join(added[:5])}"
+                f"{' ...' if len(added) > 5 else ''}): a rebuild replaces the directory whole, so they would "
+                "be lost; it is left alone: move them out first, or build into another directory"
+            )
+    if data_dir.is_dir() and manifest is None and any(data_dir.iterdir()):
         raise FileExistsError(
             f"{data_dir} exists, is not empty and has no {MANIFEST}: it was not written by a dataset "
             "builder, so it is left alone. If it is your data in HumanML3D's layout, name its kind "

@@ -293,6 +293,50 @@ def test_an_interrupted_prepare_leaves_no_partial_file_and_reruns(commands, tmp_
 # ----------------------------------------------------------------------------- training on it
 
 
+def test_a_prepared_directory_is_never_built_over_by_another_builder_or_with_added_files(
+    commands, clips, tmp_path
+):
+    """The data configs that build their own data (data=demo, data=synthetic, as debug=smoke
+    sets) pointed at a prepared dataset, and OUT as a file or a prepared dataset holding files
+    the user added (a rebuild would replace it whole): each refused in one line, nothing changed.
+    An OUT that is a symbolic link is built where it leads."""
+    src, out = tmp_path / "src", tmp_path / "out"
+    src.mkdir()
+    write_joints_bvh(src / "w.bvh", clip_at(clips["walk"], 6, 30), 30)
+    np.save(src / "d.npy", clip_joints(clips["dance_b"], tile_seconds=4))
+    args = ("--source-fps", 20, "--split", "0.5,0.5,0")
+    _run(commands, src, out, *args)
+    (tmp_path / "afile").write_text("mine")
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    before = _files(tmp_path)
+    ran = commands.together(
+        ("motion-rvq-train", "debug=smoke", f"data.data_dir={out}", "trainer.max_steps=1"),
+        ("motion-rvq-prepare", str(src), str(tmp_path / "afile"), *map(str, args)),
+        ("motion-rvq-prepare", str(src), str(tmp_path / "link"), *map(str, args)),
+        check=False,
+    )
+    expected = [
+        f"{out} holds the prepare builder's data (its builder.json), not the synthetic builder's: it is left "
+        "alone; to train on it, give data=humanml3d",
+        f"{tmp_path / 'afile'} is a file: expected a directory",
+    ]
+    for proc, needle in zip(ran[:2], expected, strict=True):
+        assert proc.returncode != 0 and needle in proc.stderr.strip().splitlines()[-1], proc.stderr[-1500:]
+    assert ran[2].returncode == 0 and (tmp_path / "link").is_symlink()  # built where the link leads
+    after = _files(tmp_path)
+    assert {k.removeprefix("real/"): v for k, v in after.items() if k.startswith("real/")} == {
+        k.removeprefix("out/"): v for k, v in before.items() if k.startswith("out/")
+    }
+    assert {k: v for k, v in after.items() if not k.startswith(("real/", ".real"))} == before
+    (out / "texts").mkdir()
+    (out / "texts" / "w.txt").write_text("a person walks#a/DET#0.0#0.0\n")
+    before = _files(tmp_path)
+    proc = _run(commands, src, out, "--source-fps", 20, "--split", "0.5,0,0.5", check=False)
+    assert proc.returncode != 0 and "holds files its build did not write (texts)" in _one_line(proc.stderr)
+    assert _files(tmp_path) == before
+
+
 def test_motion_rvq_train_trains_on_a_prepared_directory(commands, clips, tiny_training, tmp_path):
     src, out = tmp_path / "src", tmp_path / "out"
     src.mkdir()
