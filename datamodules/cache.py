@@ -142,6 +142,9 @@ def build_cached(
         _remove_leftovers(data_dir)
         log.info("building the %s data in %s (%s)", builder, data_dir, _why_building(data_dir))
         staging = Path(tempfile.mkdtemp(prefix=f".{data_dir.name}.tmp-", dir=data_dir.parent))
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(staging, 0o777 & ~mask)  # mkdtemp's 0700 would make the dataset private
         try:
             summary = write_motion_set(staging, make())
             save_json_atomic(staging / MANIFEST, {**expected, "summary": summary})

@@ -36,14 +36,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from datamodules import bvh as bvh_module
 from datamodules import joint_maps, mocap
@@ -60,16 +59,19 @@ from datamodules.cache import (
 from datamodules.mocap import ReadOptions, read_source
 from datamodules.names import name_problem
 from datamodules.npy import MotionDataError
+from datamodules.prepare_splits import (
+    PrepareError,
+    assign_splits,
+    check_split_lists,
+    read_split_dir,
+    source_name,
+)
 
 BUILDER_NAME = "prepare"
 BUILDER_VERSION = 1
 INDEX = "index.json"
 DEFAULT_FPS = {"smpl22": 20.0, "kit21": 12.5}
 KIT_MM = 1000.0  # KIT-ML positions are millimetres
-
-
-class PrepareError(MotionDataError):
-    """A setting or a source tree that cannot be prepared (one line)."""
 
 
 @dataclass(frozen=True)
@@ -99,8 +101,9 @@ class PrepareOptions:
         """PrepareError naming the first bad option."""
         checks = [
             (self.skeleton in DEFAULT_FPS, f"--skeleton {self.skeleton}: expected smpl22 or kit21"),
-            (self.fps is None or self.fps > 0, f"--fps {self.fps}: expected a number > 0"),
-            (self.source_fps is None or self.source_fps > 0, f"--source-fps {self.source_fps}: expected > 0"),
+            (self.fps is None or 0 < self.fps < math.inf, f"--fps {self.fps}: expected a number > 0"),
+            (self.source_fps is None or 0 < self.source_fps < math.inf,
+             f"--source-fps {self.source_fps}: expected a number > 0"),
             (2 <= self.min_length <= self.max_length,
              f"--min-length {self.min_length}, --max-length {self.max_length}: expected 2 <= min <= max"),
             (0 <= self.overlap < self.max_length,
@@ -145,6 +148,7 @@ def prepare(
     sources = mocap.find_sources(src, exclude=[out])
     if not sources:
         raise PrepareError(f"SRC {src}: no .bvh, .npy or .npz files under it")
+    sources, unusable = usable_sources(src, sources, options.on_bad_file)
     user_splits = read_split_dir(Path(options.split_dir)) if options.split_dir else None
     if user_splits is not None:
         check_split_lists(
@@ -161,7 +165,7 @@ def prepare(
             f"OUT {out} exists, is not empty and has no {MANIFEST}: it was not written by a dataset builder, "
             "so it is left alone; expected a new or empty directory"
         )
-    motions, index = read_all(src, sources, options, joint_map, user_splits, progress)
+    motions, index = read_all(src, sources, options, joint_map, user_splits, progress, skipped=unusable)
     if progress is not None:
         progress(len(sources), len(sources), f"writing {len(motions.joints)} motions")
     build_cached(
@@ -183,11 +187,13 @@ def read_all(
     joint_map: joint_maps.JointMap | None,
     user_splits: dict[str, tuple[str, Path, int]] | None,
     progress: Progress | None = None,
+    skipped: Sequence[dict[str, str]] = (),
 ) -> tuple[MotionSet, dict[str, Any]]:
-    """Read, cut and split every source: the MotionSet to write and its index."""
+    """Read, cut and split every source: the MotionSet to write and its index (`skipped`: the
+    files left out before, by `usable_sources`)."""
     fps = options.output_fps
     read = ReadOptions(fps, joint_map, options.units, options.up, options.source_fps, options.joint_names)
-    files, skipped, pieces, owners = [], [], {}, {}
+    files, skipped, pieces, owners = [], list(skipped), {}, {}
     maps: dict[str, dict] = {}
     for done, path in enumerate(sources):
         rel = path.relative_to(src).as_posix()
@@ -203,7 +209,7 @@ def read_all(
             stem = source_name(rel)
             names = [f"{stem}_{k:03d}" for k in range(len(cut.kept))] if cut.was_cut else [stem]
             for name in names:
-                if name_problem(name) is not None or name in owners:
+                if name_problem(name) is not None or _name_trouble(name) is not None or name in owners:
                     other = f" (that of {owners[name]})" if name in owners else ""
                     raise mocap.BadSourceFile(f"{path}: its motion name {name!r} is not a usable name{other}")
         except _TooShort as short:
@@ -293,85 +299,39 @@ def cut_pieces(num_frames: int, max_length: int, min_length: int, overlap: int) 
     return Pieces(kept, True, dropped)
 
 
-def source_name(rel: str) -> str:
-    """ "walks/a.bvh" -> "walks_a": the path relative to SRC without suffix, "/" -> "_"."""
-    return str(Path(rel).with_suffix("")).replace(os.sep, "/").replace("/", "_")
+def _name_trouble(name: str) -> str | None:
+    """Why `name` would not survive a split file (read back line by line, stripped), or None."""
+    if name != name.strip():
+        return "it begins or ends with white space"
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        return "it holds a control character"
+    return None
 
 
-def _split_keys(path: str) -> tuple[str, str, str]:
-    """How a split list may name a file: its relative path, without suffix, or its motion name."""
-    return (path, str(Path(path).with_suffix("")), source_name(path))
-
-
-def check_split_lists(
-    user_splits: dict[str, tuple[str, Path, int]], paths: Sequence[str], split_dir: str, src: Path
-) -> None:
-    """PrepareError for the first listed entry that names no file under SRC, or the first file
-    that no list names."""
-    known = {k for p in paths for k in _split_keys(p)}
-    for entry, (_, list_file, line) in user_splits.items():
-        if entry not in known:
-            raise PrepareError(
-                f"{list_file}, line {line}: {entry!r} names no .bvh/.npy/.npz file under {src}; expected a "
-                "file's name, relative path, or relative path without suffix"
-            )
-    for path in paths:
-        if not any(k in user_splits for k in _split_keys(path)):
-            raise PrepareError(
-                f"{src / path} is in none of {split_dir}/train.txt, val.txt, test.txt; expected every file "
-                "listed once (by name, relative path, or relative path without suffix)"
-            )
-
-
-def assign_splits(
-    paths: Sequence[str], options: PrepareOptions, user_splits: dict[str, tuple[str, Path, int]] | None
-) -> dict[str, str]:
-    """Each prepared file's split: from the user's lists, or by the seeded order."""
-    if user_splits is not None:  # every file is listed (check_split_lists)
-        return {p: next(user_splits[k][0] for k in _split_keys(p) if k in user_splits) for p in paths}
-    order = sorted(paths, key=lambda p: hashlib.sha256(f"{options.seed}\0{p}".encode()).hexdigest())
-    counts = split_counts(len(order), options.split)
-    bounds = np.cumsum([0, *counts])
-    return {p: SPLITS[int(np.searchsorted(bounds, i, side="right")) - 1] for i, p in enumerate(order)}
-
-
-def split_counts(n: int, shares: Sequence[float]) -> list[int]:
-    """n files in three splits by `shares` (largest remainders), each split with a share >= 1
-    when n allows, train >= 1."""
-    total = float(sum(shares))
-    raw = [n * s / total for s in shares]
-    counts = [int(r) for r in raw]
-    for i in sorted(range(3), key=lambda i: -(raw[i] - counts[i]))[: n - sum(counts)]:
-        counts[i] += 1
-    for i in (1, 2):
-        if shares[i] > 0 and counts[i] == 0 and n >= 1 + sum(s > 0 for s in shares[1:]):
-            donor = max(range(3), key=lambda j: counts[j])
-            counts[donor] -= 1
-            counts[i] += 1
-    return counts
-
-
-def read_split_dir(split_dir: Path) -> dict[str, tuple[str, Path, int]]:
-    """The user's split lists: entry -> (split, file, line); train.txt required, val/test optional."""
-    if not (split_dir / "train.txt").is_file():
-        raise PrepareError(f"--split-dir {split_dir}: expected train.txt (and val.txt, test.txt) in it")
-    entries: dict[str, tuple[str, Path, int]] = {}
-    for split in SPLITS:
-        path = split_dir / f"{split}.txt"
-        if not path.is_file():
-            continue
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
-            entry = line.strip()
-            if not entry or entry.startswith("#"):
-                continue
-            if entry in entries:
-                first = entries[entry]
-                raise PrepareError(
-                    f"{path}, line {number}: {entry!r} is listed already ({first[1]}, line {first[2]}); "
-                    "expected each file in one split"
-                )
-            entries[entry] = (split, path, number)
-    return entries
+def usable_sources(
+    src: Path, sources: Sequence[Path], on_bad_file: str
+) -> tuple[list[Path], list[dict[str, str]]]:
+    """The sources that can be read and named: regular files (not a dangling link or a pipe,
+    which would be opened before any reading), under UTF-8 names. The others are an error
+    naming the first, or with on_bad_file="skip" left out ({"path", "reason"} each)."""
+    usable, left_out = [], []
+    for path in sources:
+        rel = path.relative_to(src).as_posix()
+        try:
+            rel.encode()
+            reason = None if path.is_file() else "not a regular file (a dangling link, a pipe?)"
+        except UnicodeEncodeError:
+            reason = "its name is not valid UTF-8"
+            rel = os.fsencode(rel).decode(errors="backslashreplace")  # the bytes, shown
+        if reason is None:
+            usable.append(path)
+        elif on_bad_file == "error":
+            error = PrepareError(f"{src / rel}: {reason}")
+            error.bad_source = rel  # type: ignore[attr-defined]  # the command's hint
+            raise error
+        else:
+            left_out.append({"path": rel, "reason": reason})
+    return usable, left_out
 
 
 def _map_key(maps: dict[str, dict], resolved: dict) -> str:
@@ -413,7 +373,7 @@ def _index(
 ) -> dict[str, Any]:
     frames = sum(p["frames"] for f in files for p in f["pieces"])
     summary = {
-        "files": len(sources),
+        "files": len(files) + len(skipped),  # every file found is one or the other
         "prepared": len(files),
         "skipped": len(skipped),
         "source_frames": sum(f["frames"] for f in files),

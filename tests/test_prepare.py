@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import time
@@ -23,7 +24,8 @@ import pytest
 
 from datamodules.bvh import rotations_to_euler, write_bvh
 from datamodules.deepmimic import clip_joints, deepmimic_kinematics, load_clips, resample, to_smpl22
-from datamodules.prepare import cut_pieces, source_name, split_counts
+from datamodules.prepare import cut_pieces
+from datamodules.prepare_splits import source_name, split_counts
 from motion_rvq.features import SMPL22_SKELETON, joints_to_features, normalize_motion_positions
 
 NAMES = list(SMPL22_SKELETON.joint_names)
@@ -335,6 +337,41 @@ def test_a_prepared_directory_is_never_built_over_by_another_builder_or_with_add
     proc = _run(commands, src, out, "--source-fps", 20, "--split", "0.5,0,0.5", check=False)
     assert proc.returncode != 0 and "holds files its build did not write (texts)" in _one_line(proc.stderr)
     assert _files(tmp_path) == before
+
+
+def test_files_that_cannot_be_read_or_named_are_bad_files_not_a_crash_or_a_hang(commands, clips, tmp_path):
+    """A pipe and a dangling link (opened before any reading, a pipe would hang), a name that is
+    not UTF-8 (a traceback), and names that a split file cannot hold (white space at an end, a
+    newline): one line naming the file, or with --on-bad-file skip each left out with its reason.
+    --fps inf is a bad option."""
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("a", "b"):
+        np.save(src / f"{name}.npy", clip_joints(clips["walk"], tile_seconds=3))
+    os.mkfifo(src / "pipe.bvh")
+    (src / "gone.npy").symlink_to(tmp_path / "nowhere.npy")
+    shutil.copy(src / "a.npy", os.fsencode(src) + b"/bad\xff.npy")
+    shutil.copy(src / "a.npy", src / " lead.npy")
+    shutil.copy(src / "a.npy", src / "two\nlines.npy")
+    first = _run(commands, src, tmp_path / "out", "--source-fps", 20, check=False)
+    assert first.returncode == 1 and not (tmp_path / "out").exists()
+    assert "not a regular file" in _one_line(first.stderr) or "not valid UTF-8" in _one_line(first.stderr)
+    ran = _run(
+        commands, src, tmp_path / "out", "--source-fps", 20, "--on-bad-file", "skip", "--split", "1,1,0"
+    )
+    index = json.loads((tmp_path / "out" / "index.json").read_text())
+    reasons = {x["path"]: x["reason"] for x in index["skipped"]}
+    assert reasons["pipe.bvh"].startswith("not a regular file") and reasons["gone.npy"].startswith(
+        "not a regular"
+    )
+    assert reasons["bad\\xff.npy"] == "its name is not valid UTF-8"
+    assert "not a usable name" in reasons[" lead.npy"] and "not a usable name" in reasons["two\nlines.npy"]
+    assert sorted(
+        n for s in ("train", "val") for n in (tmp_path / "out" / f"{s}.txt").read_text().split()
+    ) == ["a", "b"]
+    assert "files: 7 found, 2 prepared, 5 skipped" in ran.stdout
+    bad = _run(commands, src, tmp_path / "o2", "--fps", "inf", check=False)
+    assert bad.returncode != 0 and "--fps inf: expected a number > 0" in bad.stderr
 
 
 def test_motion_rvq_train_trains_on_a_prepared_directory(commands, clips, tiny_training, tmp_path):

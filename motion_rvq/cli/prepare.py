@@ -178,11 +178,16 @@ class FileBar:
         self.progress.update(self.task, completed=done, file=current)
 
 
+SPLIT_ORDER = ("train", "val", "test")
+
+
 def summary_lines(result: PrepareResult, train_command: str) -> list[str]:
     """The closing summary: files, frames, seconds, pieces, skipped with reasons, time, next command."""
     index, s = result.index, result.index["summary"]
     fps = index["fps"]
-    splits = ", ".join(f"{k} {v['pieces']} ({_count(v['files'], 'file')})" for k, v in s["splits"].items())
+    splits = ", ".join(
+        f"{k} {s['splits'][k]['pieces']} ({_count(s['splits'][k]['files'], 'file')})" for k in SPLIT_ORDER
+    )
     lines = []
     if result.cached:
         lines.append(f"{result.out} is up to date: prepared before from the same files with the same options")
@@ -200,6 +205,11 @@ def summary_lines(result: PrepareResult, train_command: str) -> list[str]:
         if len(index["skipped"]) > 20:
             lines.append(f"  ... and {len(index['skipped']) - 20} more in {result.out / 'index.json'}")
     lines.append(f"time: {result.seconds:.1f} s; index: {result.out / 'index.json'}")
+    if not s["splits"]["val"]["pieces"]:
+        lines.append(
+            "note: the val split is empty, and motion-rvq-train validates on it: give val a share of "
+            "--split (files are split whole) or add files before training on this directory"
+        )
     lines.append(f"next: {train_command}")
     return lines
 
@@ -220,6 +230,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with FileBar(enabled=not args.quiet) as bar:
             result = prepare(args.src, args.out, options, progress=bar)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; {args.out} is as it was (a build is swapped in whole)", file=sys.stderr)
+        return 130
     except (MotionDataError, OSError) as error:
         hint = " (--on-bad-file skip prepares the other files)" if options.on_bad_file == "error" else ""
         message = " ".join(str(error).split())
