@@ -145,7 +145,8 @@ def prepare(
     if out == src or src.is_relative_to(out):
         raise PrepareError(f"OUT {out} holds SRC {src}: expected an output directory outside the sources")
     joint_map = joint_maps.load_joint_map(options.joint_map)
-    sources = mocap.find_sources(src, exclude=[out])
+    built = [m.parent for m in src.rglob(MANIFEST)]  # datasets prepared into SRC before: not sources
+    sources = mocap.find_sources(src, exclude=[out, *built])
     if not sources:
         raise PrepareError(f"SRC {src}: no .bvh, .npy or .npz files under it")
     sources, unusable = usable_sources(src, sources, options.on_bad_file)

@@ -374,6 +374,17 @@ def test_files_that_cannot_be_read_or_named_are_bad_files_not_a_crash_or_a_hang(
     assert bad.returncode != 0 and "--fps inf: expected a number > 0" in bad.stderr
 
 
+def test_a_dataset_prepared_into_src_is_no_source_of_the_next(commands, clips, tmp_path):
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("a", "b"):
+        np.save(src / f"{name}.npy", clip_joints(clips["walk"], tile_seconds=3))
+    _run(commands, src, src / "hml", "--source-fps", 20, "--quiet")
+    _run(commands, src, src / "kit", "--source-fps", 20, "--skeleton", "kit21", "--quiet")
+    index = json.loads((src / "kit" / "index.json").read_text())
+    assert sorted(f["path"] for f in index["files"]) == ["a.npy", "b.npy"] and not index["skipped"]
+
+
 def test_motion_rvq_train_trains_on_a_prepared_directory(commands, clips, tiny_training, tmp_path):
     src, out = tmp_path / "src", tmp_path / "out"
     src.mkdir()
