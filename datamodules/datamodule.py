@@ -159,6 +159,9 @@ class MotionDataModule(LightningDataModule):
                 raise MotionDataError(
                     f"data.{key}={name!r}: expected a split name such as 'train' (DATA_DIR/<name>.txt)"
                 )
+        for key, flag in (("mmap", mmap), ("pin_memory", pin_memory)):
+            if not isinstance(flag, bool):  # a string is truthy: data.mmap=no would turn it on
+                raise MotionDataError(f"data.{key}={flag!r}: expected true or false")
         if builder is not None and not isinstance(builder, str):
             raise MotionDataError(
                 f"data.builder={builder!r}: expected a builder name ('demo', 'synthetic') or null"

@@ -223,6 +223,12 @@ def test_a_run_killed_after_its_last_checkpoint_resumes_with_its_training_figure
     assert resumed["status"] == "completed" and resumed["step"] == 7
     train = {k: v for k, v in finished.items() if k.startswith("train/")}
     assert train and {k: v for k, v in resumed.items() if k.startswith("train/")} == train
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    shown = EventAccumulator(str(run / "tensorboard"))  # as TensorBoard shows the run
+    shown.Reload()
+    steps = [e.step for e in shown.Scalars("val/mpjpe_mm")]
+    assert steps == sorted(set(steps)) and steps[-1] == 7  # validated again at 7, shown once
 
 
 def test_resume_refuses_conflicting_overrides_listing_each(tmp_path, commands):
@@ -268,9 +274,13 @@ def test_a_resume_that_names_no_run_and_a_new_run_into_a_run_dir_are_refused_tou
         f"motion-rvq-train run; did you mean resume={run}?)",
         f"hydra.run.dir={run}": f"already holds a run (config.yaml there); nothing was changed: continue "
         f"it with motion-rvq-train resume={run}",
+        f"resume={run / '.hydra'}": f"Hydra's record of a run, not the run (did you mean resume={run}?)",
+        f"ckpt_path={tmp_path / 'nowhere.ckpt'}": f"checkpoint {tmp_path / 'nowhere.ckpt'} does not exist",
     }
     ran = commands.together(
-        *(("motion-rvq-train", "debug=smoke", "trainer.max_steps=1", arg) for arg in cases), check=False
+        *(("motion-rvq-train", "debug=smoke", "trainer.max_steps=1", arg) for arg in list(cases)[:-1]),
+        ("motion-rvq-train", f"resume={run}", list(cases)[-1]),  # a refused resume of the run itself
+        check=False,
     )
     for (arg, expected), proc in zip(cases.items(), ran, strict=True):
         lines = [line for line in proc.stderr.splitlines() if line.strip()]

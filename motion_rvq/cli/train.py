@@ -8,7 +8,6 @@ one job per run directory, `motion_rvq.runs.lock`'s.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -45,11 +44,10 @@ from motion_rvq.training.checkpoints import (
 from motion_rvq.training.fit import (
     METRICS_FILE,
     TRAIN_SPLIT_KEY,
-    SignalStop,
     add_final_figures,
     record_failure,
+    records_a_run,
     run_training,
-    stop_on_signal,
 )
 from motion_rvq.training.resuming import pick_resume_checkpoint
 
@@ -136,23 +134,20 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         validate_config(cfg)
         if launched_as_rank_zero():
             save_run_config(cfg, run_dir)
-        with stop_on_signal():  # a stop outside the training steps is recorded too
-            result = add_final_figures(cfg, run_dir, run_training(cfg, run_dir))
-    except SignalStop as e:  # before training began: nothing to continue
-        print(f"motion-rvq-train stopped by {e} before training started", file=sys.stderr)
-        stop_the_sweep_on(str(e), in_sweep)
-        return None
+        result = add_final_figures(cfg, run_dir, run_training(cfg, run_dir))
     except RunDirConflict as e:  # stop the whole sweep: every job would meet another run's files
         print(f"motion-rvq-train failed: {e}", file=sys.stderr)
         sys.exit(1)
     except Exception as e:
         writer = launched_as_rank_zero()  # the other ranks of torchrun or SLURM write nothing
         write = writer and may_record_failure(run_dir / METRICS_FILE, e)
+        if writer and cfg.get("resume") and isinstance(e, (ConfigError, CheckpointError)):
+            restore_hydra_record(run_dir)  # refused: Hydra's rewrite of the run's .hydra/ undone
         full = record_failure(run_dir / METRICS_FILE, e, run_dir, write=write)
         if full is not None:
             print(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", file=sys.stderr)
         else:
-            traceback_log = writer and not isinstance(e, ConfigError)
+            traceback_log = writer and not isinstance(e, (ConfigError, CheckpointError))  # refusals: one line
             report_failure("motion-rvq-train", e, run_dir, traceback_log=traceback_log)
         if in_sweep:
             return None  # the sweep goes on; SweepStatus makes the sweep command exit non-zero
@@ -210,12 +205,7 @@ def may_record_failure(metrics_path: Path, error: Exception) -> bool:
     kind; never over the record of a run that ran (completed, interrupted, running)."""
     if not metrics_path.is_file():
         return True
-    if not isinstance(error, ConfigError):
-        return False
-    try:
-        return json.loads(metrics_path.read_text()).get("status") == "failed"
-    except (OSError, ValueError, AttributeError):
-        return False
+    return isinstance(error, ConfigError) and not records_a_run(metrics_path)
 
 
 def monitored_value(cfg: DictConfig, metrics: dict[str, Any]) -> float | None:

@@ -29,6 +29,8 @@ def resume_dir_problem(value: Any) -> str | None:
         return "no such directory (expected the directory of an earlier motion-rvq-train run)"
     if not path.is_dir():
         return "is a file, not a directory (expected the directory of an earlier motion-rvq-train run)"
+    if path.resolve().name == ".hydra" and (path.resolve().parent / RUN_CONFIG).is_file():
+        return f"Hydra's record of a run, not the run (did you mean resume={path.parent}?)"
     if not (path / RUN_CONFIG).is_file():
         parent = f"; did you mean resume={path.parent}?" if (path.parent / RUN_CONFIG).is_file() else ""
         return f"no {RUN_CONFIG} there (expected the directory of an earlier motion-rvq-train run{parent})"

@@ -212,8 +212,11 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
                 return {"status": "interrupted", "step": step, "signal": name, "checkpoint_written": True}
             if trainer.interrupted:
                 raise RuntimeError("training was interrupted")
-            validated = getattr(trainer.lightning_module, "last_validated_step", None)
-            if validated != trainer.global_step:  # the same launched ranks validate
+            # no step trained in this session (a run resumed at its last step): validate here;
+            # else ValidateAtEnd did at the last step (in ddp_spawn's ranks, whose progress this
+            # process does not get back: the saved step says)
+            trained_to = trainer.global_step or saved_step(last_checkpoint(run_dir))
+            if trained_to == (resumed_step or 0):  # the same launched ranks validate
                 trainer.validate(module, datamodule=datamodule, verbose=False, weights_only=True)
                 save_best_if_none(trainer, best_cb, run_dir)
         final = {**metrics_cb.collect(trainer)}
@@ -224,21 +227,20 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
     except BaseException as e:
         step = trainer.global_step if trainer is not None else 0
         metrics = metrics_cb.collect(trainer) if trainer is not None else {}
-        if isinstance(e, SignalStop):  # outside the training steps (setting up, a validation)
-            if rank_zero:
-                write_metrics(metrics_path, "interrupted", step, metrics,
-                              note=f"{e}: stopped; resume to continue from the last checkpoint")  # fmt: skip
-            return {"status": "interrupted", "step": step, "signal": str(e)}
         if ctrl_c(e):  # outside the steps (setting up, a validation, twice), where Lightning exits
             signal.signal(signal.SIGINT, signal.default_int_handler)  # Lightning left it ignored
-            if rank_zero:
+            step = max(step, saved_step(last_checkpoint(run_dir)))  # ddp_spawn: the ranks' progress
+            if rank_zero and not recorded_since(metrics_path, step):
                 write_metrics(metrics_path, "interrupted", step, metrics,
                               note="SIGINT: stopped; resume to continue from checkpoints/last.ckpt")  # fmt: skip
             return {"status": "interrupted", "step": step, "signal": "SIGINT"}
         lost = None  # a rank that died or hung, said as users need it
         if trainer is not None:
             lost = lost_rank(e, step, trainer.world_size, trainer.global_rank, ddp_timeout(cfg), run_dir)
-        full = record_failure(metrics_path, lost or e, run_dir, step, metrics, write=rank_zero)
+        write = rank_zero and (
+            trainer is not None or not records_a_run(metrics_path)
+        )  # a refusal: not over a run's
+        full = record_failure(metrics_path, lost or e, run_dir, step, metrics, write=write)
         if full is not None and full is not e:
             raise full from e
         if lost is not None:
@@ -248,10 +250,34 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
 
 def ctrl_c(error: BaseException) -> bool:
     """Whether `error` is Ctrl-C: a KeyboardInterrupt, or the exit Lightning makes of one (code 1,
-    SIGINT left ignored for its shutdown)."""
+    raised while it handles the KeyboardInterrupt)."""
     if isinstance(error, KeyboardInterrupt):
         return True
-    return type(error) is SystemExit and error.code == 1 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    return type(error) is SystemExit and error.code == 1 and isinstance(error.__context__, KeyboardInterrupt)
+
+
+def records_a_run(metrics_path: Path) -> bool:
+    """Whether metrics.json is the record of a run that ran (completed, interrupted, running),
+    which a command refused before training (a bad ckpt_path, say) must not replace."""
+    try:
+        record = json.loads(metrics_path.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(record, dict) and record.get("status") != "failed"
+
+
+def recorded_since(metrics_path: Path, step: int) -> bool:
+    """Whether metrics.json already records this stop: "interrupted" at `step` or later (written by
+    the ranks that ddp_spawn started, which the launching process must not overwrite)."""
+    try:
+        record = json.loads(metrics_path.read_text())
+    except (OSError, ValueError):
+        return False
+    return (
+        isinstance(record, dict)
+        and record.get("status") == "interrupted"
+        and int(record.get("step", -1)) >= step
+    )
 
 
 def record_failure(

@@ -220,12 +220,15 @@ class RunLogger(TensorBoardLogger):
     def finalize(self, status: str) -> None:
         """The HPARAMS session's end as the run ended (torch's `hparams` writes "success" at its
         start, so a failed sweep job showed as successful): Lightning's "success" or "failed",
-        the latter "aborted" for a stop by a signal (Preempted, Ctrl-C)."""
+        the latter "running" for a stop by a signal (Preempted, Ctrl-C), which resume continues."""
         if self._hparams_written and self._experiment is not None:
             handled = sys.exc_info()[1]  # Lightning finalizes a failed run in its except block
-            stopped = isinstance(handled, (SystemExit, KeyboardInterrupt))
-            name = {"success": "STATUS_SUCCESS", "failed": "STATUS_ABORTED" if stopped else "STATUS_FAILURE"}
-            self.experiment.file_writer.add_summary(session_end(name.get(status, "STATUS_ABORTED")))
+            stopped = isinstance(handled, (SystemExit, KeyboardInterrupt))  # to be resumed: "running"
+            name = {"success": "STATUS_SUCCESS", "failed": "STATUS_RUNNING" if stopped else "STATUS_FAILURE"}
+            try:
+                self.experiment.file_writer.add_summary(session_end(name.get(status, "STATUS_UNKNOWN")))
+            except Exception as e:  # never fail a run over its HPARAMS status
+                warnings.warn(f"TensorBoard's HPARAMS session end not written: {e}", stacklevel=1)
         super().finalize(status)
 
 
@@ -274,17 +277,18 @@ def _event_records(f: BinaryIO) -> Iterator[tuple[bytes, Any]]:
         yield header + body, event
 
 
-def drop_events_past(path: Path, step: int) -> None:
+def drop_events_past(path: Path, step: int, *, keep_validation: bool = True) -> None:
     """Rewrite the event file `path` (atomically) without what a killed session logged past a
     checkpoint at `step`: every event after `step`, and the training scalars at `step` (those of
     the step that follows the checkpoint, which the resumed run logs again). The validation at
     `step` ran before the checkpoint was taken and is not repeated, so it stays; TensorBoard's
-    own purge_step would drop it with the rest."""
+    own purge_step would drop it with the rest. Not `keep_validation`: a run resumed at its
+    last step validates there again, so everything at `step` goes."""
 
     def dropped(event: Any) -> bool:
         if event.step != step:
             return event.step > step
-        return any(value.tag.startswith("train/") for value in event.summary.value)
+        return not keep_validation or any(value.tag.startswith("train/") for value in event.summary.value)
 
     with path.open("rb") as f:
         if not any(dropped(event) for _, event in _event_records(f)):
@@ -314,8 +318,10 @@ def run_logger(cfg: Any, run_dir: Path, resuming: bool, resumed_step: int | None
     purge = {}
     if resumed_step is not None:
         if launched_as_rank_zero():
+            max_steps = int(OmegaConf.select(cfg, "trainer.max_steps", default=-1) or -1)
+            again = 0 < max_steps <= resumed_step  # no step to train: the last validation runs again
             for events in sorted((tb_root / version).glob("events.out.tfevents.*")):
-                drop_events_past(events, resumed_step)
+                drop_events_past(events, resumed_step, keep_validation=not again)
     elif any((tb_root / version).glob("events.out.tfevents.*")):
         purge = {"purge_step": 0}  # started over: TensorBoard hides all the earlier session wrote
     return RunLogger(
