@@ -262,8 +262,13 @@ def test_a_resume_that_names_no_run_and_a_new_run_into_a_run_dir_are_refused_tou
     run = copy_run(smoke_run[1], tmp_path / "run")
     (tmp_path / "afile").write_text("mine")
 
-    def files() -> dict:  # but train.log, where Hydra logs each command started in the run dir
-        return {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file() and p.name != "train.log"}
+    def files() -> dict:  # but what Hydra writes where a command starts: its train.log, and .hydra/
+        hydra = run / "checkpoints" / ".hydra"  # (hydra.run.dir=<run>/checkpoints)
+        return {
+            p: p.read_bytes()
+            for p in tmp_path.rglob("*")
+            if p.is_file() and p.name != "train.log" and not p.is_relative_to(hydra)
+        }
 
     before = files()
     cases = {
@@ -275,13 +280,16 @@ def test_a_resume_that_names_no_run_and_a_new_run_into_a_run_dir_are_refused_tou
         f"hydra.run.dir={run}": f"already holds a run (config.yaml there); nothing was changed: continue "
         f"it with motion-rvq-train resume={run}",
         f"resume={run / '.hydra'}": f"Hydra's record of a run, not the run (did you mean resume={run}?)",
+        f"hydra.run.dir={run / 'checkpoints'}": f"lies inside the run {run} (config.yaml there); nothing was changed",
         f"ckpt_path={tmp_path / 'nowhere.ckpt'}": f"checkpoint {tmp_path / 'nowhere.ckpt'} does not exist",
     }
     ran = commands.together(
         *(("motion-rvq-train", "debug=smoke", "trainer.max_steps=1", arg) for arg in list(cases)[:-1]),
         ("motion-rvq-train", f"resume={run}", list(cases)[-1]),  # a refused resume of the run itself
+        ("motion-rvq-train", "-m", f"resume={run}"),  # resume= in a sweep: not how a sweep continues
         check=False,
     )
+    cases["-m"] = f"resume={run}: continues one run, not the jobs of a -m sweep"
     for (arg, expected), proc in zip(cases.items(), ran, strict=True):
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
         assert proc.returncode == 1 and len(lines) == 1 and expected in lines[0], (arg, proc.stderr[-1500:])

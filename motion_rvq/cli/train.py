@@ -87,6 +87,11 @@ def main(cfg: DictConfig) -> float | None:
     hydra_cfg = HydraConfig.get()
     if cfg.get("resume") is not None:
         try:  # before the lock: a resume= that names no run writes nothing where it points
+            if hydra_cfg.mode == RunMode.MULTIRUN:
+                raise ConfigError(
+                    f"resume={cfg.resume}: continues one run, not the jobs of a -m sweep (a sweep continues "
+                    "when its own command is run again)"
+                )
             check_resume_dir(cfg.resume)
         except ConfigError as e:
             report_failure("motion-rvq-train", e, Path(hydra_cfg.runtime.output_dir), traceback_log=False)
@@ -125,11 +130,12 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
                 if state == "unfinished":
                     cfg.resume = str(run_dir)
                     print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
-            elif (run_dir / RUN_CONFIG).is_file() and not cfg.get("ckpt_path") and launched_as_rank_zero():
+            elif (held := run_held_by(run_dir)) and not cfg.get("ckpt_path") and launched_as_rank_zero():
                 restore_hydra_record(run_dir)
-                raise ConfigError(
-                    f"hydra.run.dir={run_dir} already holds a run ({RUN_CONFIG} there); nothing was changed: "
-                    f"continue it with motion-rvq-train resume={run_dir}, or give another hydra.run.dir"
+                where = "already holds a run" if held == run_dir else f"lies inside the run {held}"
+                raise RunDirConflict(  # no failure record there: it is another run's place
+                    f"hydra.run.dir={run_dir} {where} ({RUN_CONFIG} there); nothing was changed: "
+                    f"continue it with motion-rvq-train resume={held}, or give another hydra.run.dir"
                 )
         validate_config(cfg)
         if launched_as_rank_zero():
@@ -170,6 +176,18 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         print(f"motion-rvq-train: {result['note']}", file=sys.stderr)
         stop_the_sweep_on(result["signal"], in_sweep)
     return monitored_value(cfg, result)
+
+
+def run_held_by(run_dir: Path) -> Path | None:
+    """The run directory that `run_dir` is, or lies inside, or None: a new run goes into neither
+    (inside one it would write into that run's TensorBoard run). `run_dir` is one where its
+    RUN_CONFIG is; a directory above it, where a run's config, .hydra/ and metrics.json are."""
+    if (run_dir / RUN_CONFIG).is_file():
+        return run_dir
+    for directory in run_dir.parents:
+        if all((directory / name).exists() for name in (RUN_CONFIG, ".hydra", METRICS_FILE)):
+            return directory
+    return None
 
 
 def stop_the_sweep_on(name: str, in_sweep: bool) -> None:
