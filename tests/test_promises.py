@@ -270,6 +270,44 @@ def test_ctrl_c_stops_a_sweep_after_the_running_step_and_the_same_command_contin
         assert done["status"] == "completed" and done["step"] == metrics["step"] + 2
 
 
+class SignalAt(L.Callback):
+    """A user's callback for `callbacks.extra`: sends SIGTERM to its own process as step `at`
+    (counted from 0) starts, so that the signal lands in that very step."""
+
+    def __init__(self, at: int) -> None:
+        self.at = at
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == self.at:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_a_stop_in_a_step_with_a_validation_due_keeps_that_validation(
+    commands, tiny_training, user_env, tmp_path
+):
+    """SIGTERM in step 8, where a validation is due: the run stops after that validation (which a
+    resume does not repeat), so the resumed run's TensorBoard has every validation once and its
+    best-checkpoint record knows a best saved there."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    common = [*tiny_training, "trainer.val_check_interval=4", "callbacks.checkpoint.every_n_train_steps=4"]
+    stopped = commands(
+        "motion-rvq-train", *common, "trainer.max_steps=12",
+        "callbacks.extra=[{_target_:test_promises.SignalAt,at:7}]", env=user_env,
+    )  # fmt: skip
+    run = stopped.run_dir
+    first = json.loads((run / "metrics.json").read_text())
+    assert first["status"] == "interrupted" and first["step"] == 8 and "val/mpjpe_mm" in first
+    commands("motion-rvq-train", f"resume={run}", env=user_env)  # its saved config has the callback
+    shown = EventAccumulator(str(run / "tensorboard"))
+    shown.Reload()
+    assert [e.step for e in shown.Scalars("val/mpjpe_mm")] == [4, 8, 12]
+    best = sorted((run / "checkpoints").glob("best-*.ckpt"))
+    record = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)["callbacks"]
+    (record,) = [v for k, v in record.items() if k.startswith("ModelCheckpoint")]
+    assert len(best) == 1 and record["best_model_path"] == str(best[0])
+
+
 def test_a_run_killed_before_its_first_checkpoint_starts_over_with_resume(
     commands, tiny_training, user_env, tmp_path
 ):

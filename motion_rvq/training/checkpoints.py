@@ -181,6 +181,31 @@ class BestCheckpoint(L.pytorch.callbacks.ModelCheckpoint):
                 },
             }
         super().load_state_dict(state_dict)
+        self._adopt_later_best()
+
+    def _adopt_later_best(self) -> None:
+        """A best checkpoint on disk that the record does not know was saved by a validation after
+        the checkpoint the run resumes from (a stop by a signal waits for a validation due at its
+        step): it replaced the record's best, so it becomes the record (one best is kept)."""
+        directory = Path(self.dirpath) if self.dirpath else None
+        if directory is None or not directory.is_dir() or self.mode != "min":
+            return
+        for path in sorted(directory.glob(BEST_CKPT.split("{")[0] + "*.ckpt")):
+            if str(path) in self.best_k_models:
+                continue
+            try:
+                saved = load_checkpoint(path, lightning=False).get("callbacks") or {}
+            except CheckpointError:
+                continue
+            record = next((v for k, v in saved.items() if str(k).startswith("ModelCheckpoint")), {})
+            score = record.get("current_score")
+            if score is not None and (self.best_model_score is None or score < self.best_model_score):
+                self.best_model_score, self.best_model_path = score, str(path)
+                self.best_k_models, self.kth_best_model_path, self.kth_value = (
+                    {str(path): score},
+                    str(path),
+                    score,
+                )
 
     @property
     def state_key(self) -> str:
@@ -234,10 +259,12 @@ class LastCheckpoint(L.Callback):
 
     SIGTERM (what SLURM sends before preemption or at the time limit) and SIGINT (Ctrl-C): the
     handler only notes it; at the end of the batch that is running (after the rest of a running
-    validation), the checkpoint is written and `Preempted` is raised, which the entry point turns
-    into an "interrupted" run (a second Ctrl-C stops at once, as Python's KeyboardInterrupt). Under DDP the ranks agree on it each step (one all-reduce of a flag, read one step
-    later so that the host never waits for the device), so they stop at the same step, the one
-    after the next. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
+    validation), the checkpoint is written, and `Preempted` is raised at the next batch's start,
+    after a validation due at that step (which a resume does not repeat), which the entry point
+    turns into an "interrupted" run (a second Ctrl-C stops at once, as Python's
+    KeyboardInterrupt). Under DDP the ranks agree on it each step (one all-reduce of a flag, read
+    one step later so that the host never waits for the device), so they stop at the same step,
+    the one after the next. Lightning's own SIGTERM handling, which would stop without a checkpoint, is
     replaced for the duration of training.
     """
 
@@ -253,7 +280,7 @@ class LastCheckpoint(L.Callback):
         self._agreed: distributed.AgreedLater | None = None  # DDP: the ranks' flags, one step old
 
     def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        self._agreed = None
+        self._agreed, self.stopped_at = None, None
         if threading.current_thread() is threading.main_thread():
             self._old_handler = signal.signal(signal.SIGTERM, self._on_sigterm)
             self._old_int_handler = signal.signal(signal.SIGINT, self._on_sigterm)
@@ -299,9 +326,14 @@ class LastCheckpoint(L.Callback):
         stop = self._stop_requested(trainer)
         if periodic or last or stop:
             self.save(trainer)
-        if stop and not last:
+        if stop and not last:  # stopped at the next batch's start: a validation due now runs first
             self.stopped_at = step
-            raise Preempted(f"{self.signal_name}: stopped at step {step} with {self.path} written")
+
+    def on_train_batch_start(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int
+    ) -> None:
+        if self.stopped_at is not None:
+            raise Preempted(f"{self.signal_name}: stopped at step {self.stopped_at} with {self.path} written")
 
     def save(self, trainer: L.Trainer) -> None:
         """last.ckpt, keeping the one it replaces as previous.ckpt. At every moment last.ckpt is
