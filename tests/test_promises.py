@@ -210,23 +210,31 @@ def test_data_kit_trains_on_a_kit_layout_directory(commands, tmp_path):
 
 
 # --------------------------------------------------------------------------- SIGTERM and SIGKILL
-def test_sigterm_stops_after_the_running_step_with_a_checkpoint_at_that_step(
-    commands, tiny_training, user_env, tmp_path
-):
-    log, cwd = tmp_path / "steps.log", tmp_path / "cwd"
+def signalled_after_three_steps(commands, args: list[str], log: Path, cwd: Path, env: dict, signum: int):
+    """`motion-rvq-train ARGS` with the step log, sent `signum` once three steps have started;
+    (the process, its stdout, its stderr) once it has ended."""
     proc = commands.popen(
-        "motion-rvq-train", *tiny_training, "trainer.max_steps=500", "trainer.val_check_interval=500",
-        "callbacks.checkpoint.every_n_train_steps=1000", *with_step_log(log),
-        cwd=cwd, env={**os.environ, **user_env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        "motion-rvq-train", *args, *with_step_log(log),
+        cwd=cwd, env={**os.environ, **env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
         wait_until(lambda: len(step_log(log)) >= 3, proc, "three training steps")
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         out, err = proc.communicate(timeout=HANG)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    return proc, out, err
+
+
+def test_sigterm_stops_after_the_running_step_with_a_checkpoint_at_that_step(
+    commands, tiny_training, user_env, tmp_path
+):
+    log, cwd = tmp_path / "steps.log", tmp_path / "cwd"
+    args = [*tiny_training, "trainer.max_steps=500", "trainer.val_check_interval=500",
+            "callbacks.checkpoint.every_n_train_steps=1000"]  # fmt: skip
+    proc, out, err = signalled_after_three_steps(commands, args, log, cwd, user_env, signal.SIGTERM)
     assert proc.returncode == 0, err[-3000:]
     run_dir = the_run_dir(cwd)
     started = max(step_log(log))
@@ -246,18 +254,9 @@ def test_ctrl_c_stops_a_sweep_after_the_running_step_and_the_same_command_contin
     cwd.mkdir()
     args = ["-m", *tiny_training, "trainer.val_check_interval=300", "callbacks.checkpoint.every_n_train_steps=1000",
             "model.num_quantizers=1,2", f"hydra.sweep.dir={sweep_dir}"]  # fmt: skip
-    proc = commands.popen(
-        "motion-rvq-train", *args, "trainer.max_steps=300", *with_step_log(log),
-        cwd=cwd, env={**os.environ, **user_env}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    try:
-        wait_until(lambda: len(step_log(log)) >= 3, proc, "three training steps")
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=HANG)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    proc, _, err = signalled_after_three_steps(
+        commands, [*args, "trainer.max_steps=300"], log, cwd, user_env, signal.SIGINT
+    )
     assert proc.returncode == 130, err[-3000:]
     metrics = json.loads((sweep_dir / "0" / "metrics.json").read_text())
     assert metrics["status"] == "interrupted" and metrics["step"] == max(step_log(log)) + 1 < 300
