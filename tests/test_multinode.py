@@ -406,3 +406,56 @@ def test_trainer_ddp_cpu_runs_and_resumes_in_one_dir_and_ends_where_two_nodes_en
     for key, value in spawned.items():
         torch.testing.assert_close(value, torchrun[key], rtol=0, atol=1e-5, msg=key)
     assert metrics["val/mpjpe_mm"] == pytest.approx(nodes.metrics["val/mpjpe_mm"], rel=1e-5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "who, expected_exit",
+    [("the launching process", 0), ("one rank", 0), ("the whole session (Ctrl-C)", 130)],
+)
+def test_trainer_ddp_cpu_stops_on_a_signal_with_a_checkpoint_whoever_gets_it(
+    commands, tmp_path, who, expected_exit
+):
+    """`trainer=ddp_cpu` (ddp_spawn) stopped by SIGTERM to the launching process only (`kill`,
+    `timeout`), to one spawned rank, or Ctrl-C to every process: the ranks stop together after
+    a step with last.ckpt written, the launching process records that step ("interrupted") and
+    says how to continue, and no process is left. (Lightning's launcher died at once on the
+    first, waited forever on the second, and recorded a step the ranks had not saved yet on
+    the third.)"""
+    probe_dir, cwd = tmp_path / "probe", tmp_path / "cwd"
+    args = [*TINY, "trainer=ddp_cpu", "trainer.max_steps=2000", "trainer.val_check_interval=2000",
+            "callbacks.checkpoint.every_n_train_steps=5000"]  # fmt: skip
+    signals = {"signal_rank": 1, "signal_step": 3, "signal_name": "SIGTERM"} if who == "one rank" else {}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p),
+    }
+    proc = commands.popen("motion-rvq-train", *args, probe(probe_dir, **signals), cwd=cwd, env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + HANG_GUARD_S
+        while not (probe_dir / "rank1.pid").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, "the ranks did not start training"
+            time.sleep(0.05)
+        ranks = [int((probe_dir / f"rank{r}.pid").read_text()) for r in (0, 1)]
+        if who == "the launching process":
+            proc.send_signal(signal.SIGTERM)
+        elif who.startswith("the whole session"):
+            os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=HANG_GUARD_S)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == expected_exit, err[-3000:]
+    run = next((cwd / "outputs").glob("*/*"))
+    metrics = json.loads((run / "metrics.json").read_text())
+    saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"]
+    assert metrics["status"] == "interrupted" and 0 < metrics["step"] == saved < 2000
+    assert "train/loss" in metrics  # the ranks' latest figures came back with their step
+    assert f"at step {saved}; checkpoint written; continue with: motion-rvq-train resume={run}" in err
+    for pid in ranks:  # each rank has ended
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    if who == "one rank":
+        assert saved == 5  # it stopped at the end of step 4; the other rank agreed on it one step later

@@ -58,16 +58,22 @@ def process_group_timeout(timeout_s: float | None, accelerator: Any) -> timedelt
 def with_timeout(trainer_kwargs: dict[str, Any], timeout: timedelta) -> dict[str, Any]:
     """Lightning Trainer arguments whose `strategy`, when it names a strategy that takes a
     process-group timeout (ddp, ddp_spawn, ddp_fork, fsdp, ...), is that strategy built with
-    `timeout`; other arguments are returned as they are."""
-    from lightning.pytorch.strategies import StrategyRegistry
+    `timeout` (a spawning DDP one as `StoppableSpawnDDP`); other arguments are returned as they
+    are."""
+    from lightning.pytorch.strategies import DDPStrategy, StrategyRegistry
 
     name = trainer_kwargs.get("strategy")
     if not isinstance(name, str) or name not in StrategyRegistry:
         return trainer_kwargs
     entry = StrategyRegistry[name]
-    if "timeout" not in inspect.signature(entry["strategy"]).parameters:
+    strategy = entry["strategy"]
+    if "timeout" not in inspect.signature(strategy).parameters:
         return trainer_kwargs
-    return {**trainer_kwargs, "strategy": entry["strategy"](**entry["init_params"], timeout=timeout)}
+    if strategy is DDPStrategy and entry["init_params"].get("start_method", "popen") != "popen":
+        from motion_rvq.runs.spawned import StoppableSpawnDDP  # ddp_spawn, ddp_fork: stopped by signals
+
+        strategy = StoppableSpawnDDP
+    return {**trainer_kwargs, "strategy": strategy(**entry["init_params"], timeout=timeout)}
 
 
 class RankLost(RuntimeError):

@@ -275,6 +275,7 @@ class LastCheckpoint(L.Callback):
         self.sigterm = False  # a stop was asked for (SIGTERM or SIGINT): `signal_name` says which
         self.signal_name = "SIGTERM"
         self.stopped_at: int | None = None
+        self._ctrl_c = False
         self._old_handler: Any = None
         self._old_int_handler: Any = None
         self._agreed: distributed.AgreedLater | None = None  # DDP: the ranks' flags, one step old
@@ -286,10 +287,12 @@ class LastCheckpoint(L.Callback):
             self._old_int_handler = signal.signal(signal.SIGINT, self._on_sigterm)
 
     def _on_sigterm(self, signum: int, frame: Any) -> None:
-        if signum == signal.SIGINT and self.sigterm:  # Ctrl-C again: do not wait for the batch end
+        if signum == signal.SIGINT and self._ctrl_c:  # Ctrl-C again: do not wait for the batch end
             raise KeyboardInterrupt
+        self._ctrl_c = self._ctrl_c or signum == signal.SIGINT
+        if not self.sigterm:  # the first signal names the stop (ddp_spawn's ranks get two)
+            self.signal_name = signal.Signals(signum).name
         self.sigterm = True
-        self.signal_name = signal.Signals(signum).name
 
     def _restore_handler(self) -> None:
         if self._old_handler is not None:

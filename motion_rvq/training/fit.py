@@ -35,6 +35,7 @@ from motion_rvq.runs.ddp import (
     process_group_timeout,
     with_timeout,
 )
+from motion_rvq.runs.spawned import RanksStopped
 from motion_rvq.training.callbacks import (
     EndProcessGroupAtExit,
     ExactResume,
@@ -198,18 +199,15 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         with LaunchedRanks(cfg, run_dir, ckpt_path, trainer):
             try:
                 trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path or None, weights_only=True)
-            except Preempted:
-                step = last_cb.stopped_at or trainer.global_step
-                name = last_cb.signal_name
+            except Preempted as stop:
+                step, name, metrics, written = stopped_where(stop, trainer, last_cb, metrics_cb, run_dir)
                 if trainer.is_global_zero:
-                    write_metrics(
-                        metrics_path,
-                        "interrupted",
-                        step,
-                        metrics_cb.collect(trainer),
-                        note=f"{name}: stopped after writing checkpoints/last.ckpt; resume to continue",
+                    done = (
+                        "after writing checkpoints/last.ckpt" if written else "with its last checkpoint kept"
                     )
-                return {"status": "interrupted", "step": step, "signal": name, "checkpoint_written": True}
+                    note = f"{name}: stopped {done}; resume to continue"
+                    write_metrics(metrics_path, "interrupted", step, metrics, note=note)
+                return {"status": "interrupted", "step": step, "signal": name, "checkpoint_written": written}
             if trainer.interrupted:
                 raise RuntimeError("training was interrupted")
             # no step trained in this session (a run resumed at its last step): validate here;
@@ -246,6 +244,17 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
         if lost is not None:
             raise lost from e
         raise
+
+
+def stopped_where(
+    stop: Preempted, trainer: L.Trainer, last_cb: LastCheckpoint, metrics_cb: MetricsJson, run_dir: Path
+) -> tuple[int, str, dict[str, Any], bool]:
+    """(step, signal, latest figures, whether last.ckpt was written at that step) of a stop by a
+    signal: this process's, or what ddp_spawn's rank 0 sent back (`RanksStopped`)."""
+    if isinstance(stop, RanksStopped):
+        step = stop.step if stop.step is not None else saved_step(last_checkpoint(run_dir))
+        return step, stop.signal_name, stop.metrics, stop.written
+    return last_cb.stopped_at or trainer.global_step, last_cb.signal_name, metrics_cb.collect(trainer), True
 
 
 def ctrl_c(error: BaseException) -> bool:
