@@ -269,6 +269,46 @@ def test_ctrl_c_stops_a_sweep_after_the_running_step_and_the_same_command_contin
         assert done["status"] == "completed" and done["step"] == metrics["step"] + 2
 
 
+class CtrlCAfterTheFirstJob:
+    """A Hydra callback (`+hydra.callbacks.<name>._target_=`): Ctrl-C to its own process as
+    Hydra ends the sweep's first job, so that it lands in Hydra's code between two jobs; once
+    (while `marker` does not exist)."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = Path(marker)
+
+    def on_job_end(self, config, job_return, **kwargs) -> None:
+        if not self.marker.exists():
+            self.marker.touch()
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def __getattr__(self, name: str):  # Hydra calls every other hook too
+        return lambda *args, **kwargs: None
+
+
+def test_ctrl_c_between_two_jobs_of_a_sweep_is_one_line_naming_the_sweep_dir_to_continue(
+    commands, tiny_training, user_env, tmp_path
+):
+    """Ctrl-C where Hydra runs, between two jobs: one line, exit 130, not Hydra's traceback; it
+    names the (time-stamped) sweep directory, and the command it gives continues the sweep."""
+    callback = (
+        f"+hydra.callbacks.ctrl_c={{_target_:test_promises.CtrlCAfterTheFirstJob,marker:'{tmp_path / 'm'}'}}"
+    )
+    args = ["-m", *tiny_training, "trainer.max_steps=2", "model.num_quantizers=1,2", callback]
+    stopped = commands("motion-rvq-train", *args, env=user_env, check=False)
+    assert stopped.returncode == 130, stopped.stderr[-3000:]
+    assert "Traceback" not in stopped.stderr
+    last = stopped.stderr.strip().splitlines()[-1]
+    (sweep_dir,) = [p.relative_to(stopped.cwd) for p in (stopped.cwd / "multirun").glob("*/*")]
+    assert last == (
+        "motion-rvq-train: stopped by Ctrl-C (SIGINT); the jobs it completed are kept: "
+        f"rerun the same command with hydra.sweep.dir={sweep_dir} to continue the sweep"
+    )
+    again = commands("motion-rvq-train", *args, f"hydra.sweep.dir={sweep_dir}", cwd=stopped.cwd, env=user_env)
+    assert "already completed; skipped" in again.stdout
+    assert f"sweep {sweep_dir}: 2 of 2 jobs completed" in again.stdout
+
+
 class SignalAt(L.Callback):
     """A user's callback for `callbacks.extra`: sends SIGTERM to its own process as step `at`
     (counted from 0) starts, so that the signal lands in that very step."""

@@ -34,7 +34,7 @@ from motion_rvq.runs.resume import (
     save_run_config,
     sweep_job_state,
 )
-from motion_rvq.runs.sweeps import as_number, read_job
+from motion_rvq.runs.sweeps import as_number, read_job, rerun_hint
 from motion_rvq.training.checkpoints import (
     CHECKPOINT_DIR,
     CheckpointError,
@@ -161,7 +161,7 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
     if result["status"] == "interrupted":
         name = result.get("signal", "SIGTERM")
         again = (
-            "rerun the same command to continue the sweep (completed jobs are skipped, this one resumes)"
+            f"{rerun_hint()} to continue the sweep (completed jobs are skipped, this one resumes)"
             if in_sweep
             else f"continue with: motion-rvq-train resume={run_dir}"
         )

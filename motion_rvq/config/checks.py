@@ -206,9 +206,19 @@ _MISSING = object()
 
 def checked_hydra_main(command: str, config_dir: str, config_name: str, main: Any) -> None:
     """Run the Hydra app `main` after `check_overrides`: a bad key or group option on the
-    command line is one line on stderr and exit code 2."""
+    command line is one line on stderr and exit code 2. Ctrl-C where Hydra itself runs (between
+    a sweep's jobs, composing the config) is one line and exit code 130, not a traceback; the
+    jobs stop on it themselves (a run records it, a sweep stops)."""
     problem = check_overrides(config_dir, config_name, sys.argv[1:])
     if problem:
         print(f"{command}: bad override {problem}", file=sys.stderr)
         sys.exit(2)
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:
+        from motion_rvq.runs.sweeps import rerun_hint
+
+        sweep = any(arg in ("-m", "--multirun") for arg in sys.argv[1:])
+        again = f"; the jobs it completed are kept: {rerun_hint()} to continue the sweep" if sweep else ""
+        print(f"{command}: stopped by Ctrl-C (SIGINT){again}", file=sys.stderr)
+        sys.exit(130)

@@ -41,7 +41,7 @@ from motion_rvq.runs.search_space import (
     override_key,
     search_space,
 )
-from motion_rvq.runs.sweeps import as_number, read_job, shorten
+from motion_rvq.runs.sweeps import as_number, read_job, rerun_hint, shorten
 
 if TYPE_CHECKING:
     import optuna
@@ -315,7 +315,9 @@ class Search:
     def finish(self, trial: optuna.Trial, outcome: Outcome) -> None:
         """Tell the study and say what the trial came to."""
         if outcome.state == "interrupted":
-            self.stopped = f"trial {trial.number} was interrupted; rerun the same command to continue it"
+            self.stopped = (
+                f"trial {trial.number} was interrupted; {rerun_hint(self.sweep_dir)} to continue it"
+            )
             print(f"search trial {trial.number}: interrupted (SIGTERM), left running in the study")
             return
         trial.set_user_attr("overrides", [p.override(trial.params[p.name]) for p in self.params])

@@ -69,6 +69,21 @@ def parse_overrides(path: Path) -> dict[str, str]:
     return out
 
 
+def rerun_hint(sweep_dir: str | Path | None = None) -> str:
+    """How to continue a sweep: the same command, with `hydra.sweep.dir=` (`sweep_dir`, or the
+    running sweep's) where the command line does not name it: the default one is time-stamped,
+    so the same command alone would start a new sweep."""
+    if sweep_dir is None:  # a job's; else the sweep's as it started (set by SweepStatus)
+        from hydra.core.hydra_config import HydraConfig
+
+        sweep_dir = SweepStatus.sweep_dir
+        if sweep_dir is None and HydraConfig.initialized():
+            sweep_dir = HydraConfig.get().sweep.dir
+    if sweep_dir is None or any(arg.startswith("hydra.sweep.dir=") for arg in sys.argv[1:]):
+        return "rerun the same command"
+    return f"rerun the same command with hydra.sweep.dir={sweep_dir}"
+
+
 def shorten(text: str, limit: int = 120) -> str:
     """The last non-empty line of `text` (where a traceback says what went wrong), on one line,
     cut to `limit` characters."""
@@ -137,6 +152,11 @@ class SweepStatus(Callback):
     """At the end of a multirun: one line per failed job and a count; exit code 1 when any job
     failed (the basic sweeper would otherwise stop at the first failure, or hide it)."""
 
+    sweep_dir: str | None = None  # the running multirun's, also between its jobs (`rerun_hint`)
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        SweepStatus.sweep_dir = str(config.hydra.sweep.dir)
+
     def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
         if not sweep_dir.is_dir():
@@ -150,7 +170,7 @@ class SweepStatus(Callback):
         if failed:
             print(
                 f"  see {sweep_dir}/<job>/metrics.json (and error.log, for errors other than a bad config); "
-                "rerun the same command to resume",
+                f"{rerun_hint(config.hydra.sweep.dir)} to resume",
                 file=sys.stderr,
             )
             sys.exit(1)
