@@ -166,7 +166,10 @@ def _read_array(
                 if "fps" in keys:
                     fps = _scalar(loaded["fps"], label, "fps")
                 if "names" in keys:
-                    names = [str(n) for n in np.asarray(loaded["names"]).reshape(-1)]
+                    names = [  # byte strings too (np.savez of a bytes array, MATLAB or HDF5 exports)
+                        n.decode("utf-8", "replace") if isinstance(n, bytes) else str(n)
+                        for n in np.asarray(loaded["names"]).reshape(-1)
+                    ]
         else:
             array = loaded
     except BadSourceFile:

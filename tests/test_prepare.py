@@ -229,6 +229,8 @@ def test_joint_arrays_npy_and_npz_with_names_fps_and_kit21(commands, clips, tmp_
     np.save(src / "plain.npy", walk)  # SMPL-22 order, metres, no fps: --source-fps
     order = np.random.default_rng(0).permutation(22)
     np.savez(src / "named.npz", positions=walk[:, order] * 1000, fps=40.0, names=np.array(NAMES)[order])
+    as_bytes = np.array(NAMES, dtype="S")[order]  # the names as byte strings, as HDF5 exports give them
+    np.savez(src / "bytes.npz", positions=walk[:, order] * 1000, fps=40.0, names=as_bytes)
     ran = _run(commands, src, out, check=False)
     assert ran.returncode == 1 and "plain.npy: no frame rate" in _one_line(ran.stderr)
     _run(commands, src, out, "--source-fps", 20)
@@ -237,6 +239,7 @@ def test_joint_arrays_npy_and_npz_with_names_fps_and_kit21(commands, clips, tmp_
     a, b = (np.load(out / "new_joint_vecs" / f"{n}.npy") for n in ("plain", "named"))
     np.testing.assert_allclose(b, joints_to_features(walk[::2][: len(b) + 1]), atol=TOL)
     np.testing.assert_allclose(a, joints_to_features(walk), atol=TOL)
+    np.testing.assert_array_equal(np.load(out / "new_joint_vecs" / "bytes.npy"), b)
     kit = tmp_path / "kit"
     ran = _run(commands, src, kit, "--source-fps", 20, "--skeleton", "kit21", "--min-length", 20)
     assert "data=kit" in ran.stdout and json.loads((kit / "index.json").read_text())["fps"] == 12.5
