@@ -192,6 +192,7 @@ def test_resume_continues_in_the_run_dir_with_its_saved_config(smoke_run, comman
     assert metrics(run)["step"] == 12 and state(run)["global_step"] == 12
     saved_model = state(run)["hyper_parameters"]["model"]
     assert saved_model["num_embeddings"] == 32  # the saved config, not the default
+    assert state(run)["hyper_parameters"]["data_name"] == "synthetic"  # the first session's data=, not demo
     assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
 
 

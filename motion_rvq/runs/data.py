@@ -32,12 +32,28 @@ def data_label(data: Any, choice: str | None = None) -> str:
 
 
 def data_choice(cfg: DictConfig) -> str:
-    """The data group option of this run (demo, synthetic, humanml3d, ...) as Hydra chose it; the
-    data's builder or directory name outside Hydra."""
+    """The data group option of this run (demo, synthetic, humanml3d, ...) as Hydra chose it in
+    the run's first session (a resumed run's command line has none: Hydra's default is demo);
+    the data's builder or directory name outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
 
-    choice = HydraConfig.get().runtime.choices.get("data") if HydraConfig.initialized() else None
+    choice = first_session_choice(Path(str(cfg.resume)), "data") if cfg.get("resume") else None
+    if choice is None and not cfg.get("resume") and HydraConfig.initialized():
+        choice = HydraConfig.get().runtime.choices.get("data")
     return data_label(cfg.data, choice)
+
+
+def first_session_choice(run_dir: Path, group: str) -> str | None:
+    """The option of config group `group` that the first session of the run in `run_dir` used,
+    from the copy of Hydra's record it kept (None for a run that kept none)."""
+    from motion_rvq.runs.resume import HYDRA_RECORD
+
+    try:
+        record = yaml.safe_load((run_dir / HYDRA_RECORD / "hydra.yaml").read_text())
+        choice = record["hydra"]["runtime"]["choices"].get(group)
+    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        return None
+    return str(choice) if choice is not None else None
 
 
 def make_datamodule(cfg: DictConfig) -> Any:
