@@ -227,8 +227,14 @@ def test_a_checkpoint_of_another_config_names_the_mismatching_keys(run):
         CheckpointError, match=r"last.ckpt was written for another configuration: model.num_embeddings"
     ):
         check_compatible(run / "checkpoints" / "last.ckpt", checkpoint, other)
-    same = RVQVAEModule(model=checkpoint["hyper_parameters"]["model"], feature_dim=263)
+    saved = checkpoint["state_dict"]
+    same = RVQVAEModule(
+        model=checkpoint["hyper_parameters"]["model"], feature_dim=263, mean=saved["mean"], std=saved["std"]
+    )
     assert incompatibilities(checkpoint, same) == []
+    other_data = RVQVAEModule(model=checkpoint["hyper_parameters"]["model"], feature_dim=263)
+    (problem,) = incompatibilities(checkpoint, other_data)  # the same model, other data statistics
+    assert problem.startswith("the training data's statistics (Mean.npy, Std.npy in data.data_dir)")
 
 
 def test_resume_falls_back_to_the_newest_good_checkpoint_only_when_asked(run, tmp_path):

@@ -168,6 +168,21 @@ def test_a_relative_data_dir_is_kept_absolute_so_the_run_resumes_from_anywhere(c
     assert json.loads((run / "metrics.json").read_text())["step"] == 6, ran.stderr + again.stderr
 
 
+def test_a_resume_whose_data_statistics_changed_is_refused_naming_them(commands, tmp_path):
+    """Std.npy rewritten between a run and its resume: the data would be normalised by the new
+    statistics and the checkpoint's reconstructions read back by its old ones; one line naming
+    the files, the run's record untouched."""
+    ran = commands("motion-rvq-train", *TRAIN, "data=synthetic", f"data.data_dir={tmp_path / 'data'}")
+    record = (ran.run_dir / "metrics.json").read_text()
+    std = tmp_path / "data" / "Std.npy"
+    np.save(std, np.load(std) * 3)
+    again = commands("motion-rvq-train", f"resume={ran.run_dir}", "trainer.max_steps=6", check=False)
+    assert again.returncode == 1
+    line = one_line(again.stderr)
+    assert "(Mean.npy, Std.npy in data.data_dir) are not the checkpoint's: std (by up to" in line
+    assert "last.ckpt" in line and (ran.run_dir / "metrics.json").read_text() == record
+
+
 def test_building_the_data_says_where_on_first_use(trained):
     assert f"building the synthetic data in {trained['data']} (first use)" in trained["output"]
     assert (trained["data"] / "builder.json").is_file()

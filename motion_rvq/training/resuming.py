@@ -54,7 +54,28 @@ def incompatibilities(checkpoint: dict[str, Any], module: torch.nn.Module, limit
         if keys:
             more = f" (+{len(keys) - limit} more)" if len(keys) > limit else ""
             problems.append(f"{label} state_dict keys: " + "; ".join(keys[:limit]) + more)
+    if not problems:
+        problems += other_statistics(saved, current)
     return problems
+
+
+def other_statistics(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """The data statistics (the `mean`, `std` buffers) where those saved differ from those of the
+    data the run reads now: its features would be normalised by the one and the checkpoint's
+    reconstructions read back by the other."""
+    differing = []
+    for key in ("mean", "std"):
+        old, new = saved.get(key), current.get(key)
+        if isinstance(old, torch.Tensor) and isinstance(new, torch.Tensor) and old.shape == new.shape:
+            if not torch.allclose(old.double(), new.double(), rtol=1e-5, atol=1e-7):
+                differing.append(f"{key} (by up to {(old.double() - new.double()).abs().max().item():.3g})")
+    if not differing:
+        return []
+    return [
+        "the training data's statistics (Mean.npy, Std.npy in data.data_dir) are not the checkpoint's: "
+        f"{' and '.join(differing)}; the data changed since it was written: put back the run's "
+        "files, or start a new run"
+    ]
 
 
 def check_compatible(path: str | os.PathLike, checkpoint: dict[str, Any], module: torch.nn.Module) -> None:
