@@ -66,8 +66,12 @@ def read_split(data_dir: Path, split: str) -> list[str]:
             f"split file {path} not found: expected one motion name per line "
             f"(HumanML3D layout: DATA_DIR/train.txt, val.txt, test.txt)"
         )
+    try:  # a byte-order mark (Windows editors' "UTF-8 with BOM") is not part of the first name
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise MotionDataError(f"split file {path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
     names = []
-    for number, line in enumerate(path.read_text().splitlines(), start=1):
+    for number, line in enumerate(text.splitlines(), start=1):
         if line.strip():
             name = line.strip().removesuffix(".npy")
             names.append(check_motion_name(name, f"split file {path}, line {number}"))

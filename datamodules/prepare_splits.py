@@ -87,7 +87,11 @@ def read_split_dir(split_dir: Path) -> dict[str, tuple[str, Path, int]]:
         path = split_dir / f"{split}.txt"
         if not path.is_file():
             continue
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
+        try:  # a byte-order mark (Windows editors' "UTF-8 with BOM") is not part of the first entry
+            text = path.read_text(encoding="utf-8-sig")
+        except UnicodeDecodeError as e:
+            raise PrepareError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
+        for number, line in enumerate(text.splitlines(), start=1):
             entry = line.strip()
             if not entry or entry.startswith("#"):
                 continue

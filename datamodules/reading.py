@@ -34,6 +34,9 @@ from motion_rvq.features.layout import layout_for_dim
 
 log = logging.getLogger(__name__)
 
+# The feature dims of the data groups that set a dataset's frame rate and lengths with its dim.
+DATASET_DIMS = {263: "humanml3d", 251: "kit"}
+
 
 @dataclass
 class SplitScan:
@@ -138,9 +141,11 @@ class SplitReader:
         scan = self.scan("train")
         majority = majority_dim(scan.files)
         if majority not in (None, self.dim):
+            known = DATASET_DIMS.get(majority)  # KIT-ML's under data=humanml3d: its fps and lengths too
+            fix = f"use data={known}" if known else f"set data.feature_dim={majority}"
             raise MotionDataError(
                 f"data.feature_dim={self.dim}: the motions of {self.data_dir} have {majority} features "
-                f"(e.g. {next(f.path for f in scan.files if f.dim == majority)}); set data.feature_dim={majority} "
+                f"(e.g. {next(f.path for f in scan.files if f.dim == majority)}); {fix} "
                 "or point data.data_dir at the matching dataset"
             )
 

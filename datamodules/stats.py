@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterable
 
 import numpy as np
 
 from motion_rvq.features.layout import FeatureLayout, layout_for_dim
+
+log = logging.getLogger(__name__)
 
 
 def compute_mean_std(
@@ -17,7 +20,8 @@ def compute_mean_std(
     contacts), so that a group shares one value, as the dataset's Std.npy does.
 
     Accumulates in float64 in one pass (sums and sums of squares are shifted by the first
-    frame for stability). Returns float32 (D,) arrays; a zero std is raised to `eps`.
+    frame for stability). Returns float32 (D,) arrays; a group whose std is 0 (at most `eps`: its
+    features are constant) gets 1, with a warning naming it.
     """
     count, shift, total, total_sq = 0, None, None, None
     for motion in motions:
@@ -41,6 +45,16 @@ def compute_mean_std(
     mean = mean_shifted + shift
     std = np.sqrt(var)
     layout = layout or layout_for_dim(mean.shape[0])
-    for group in layout.groups().values():
+    constant = []
+    for name, group in layout.groups().items():
         std[group] = std[group].mean()
+        if std[group].max() <= eps:  # e.g. foot contacts that never change in a small data set
+            std[group] = 1.0
+            constant.append(f"{name} (dims {group.start}-{group.stop - 1})")
+    if constant:
+        log.warning(
+            "the train split's %s features never change: their std is set to 1 (divided by about 0, "
+            "any other value would come out huge)",
+            ", ".join(constant),
+        )
     return mean.astype(np.float32), np.maximum(std, eps).astype(np.float32)

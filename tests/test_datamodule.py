@@ -346,6 +346,21 @@ def test_written_std_is_averaged_within_each_feature_group(data_dir):
         np.testing.assert_allclose(std[group][0], frames[:, group].std(0).mean(), rtol=1e-5)
 
 
+def test_a_feature_group_constant_over_the_train_split_gets_std_1_with_a_warning(data_dir, caplog):
+    """Foot contacts that never change (a small data set of one's own): their std is 0, and
+    1e-8 in its place made any other value huge (a validation loss of 1e10)."""
+    contacts = layout_for_dim(D).contacts
+    for path in (data_dir / "new_joint_vecs").glob("*.npy"):
+        x = np.load(path)
+        x[:, contacts] = 0.0 if path.stem.startswith("train") else 1.0
+        np.save(path, x)
+    with caplog.at_level(logging.WARNING, logger="datamodules.stats"):
+        make_dm(data_dir).setup("fit")
+    std = np.load(data_dir / "Std.npy")
+    assert (std[contacts] == 1.0).all() and (std != 1.0).sum() == D - (contacts.stop - contacts.start)
+    assert f"contacts (dims {contacts.start}-{contacts.stop - 1}) features never change" in caplog.text
+
+
 def test_existing_mean_std_are_used_and_never_rewritten(data_dir):
     mean, std = np.full(D, 0.5, np.float32), np.full(D, 2.0, np.float32)
     np.save(data_dir / "Mean.npy", mean)
@@ -474,6 +489,26 @@ def test_missing_split_file_is_an_error_naming_it(data_dir):
     (data_dir / "val.txt").unlink()
     with pytest.raises(MotionDataError, match=r"split file .*val.txt not found"):
         make_dm(data_dir).setup("fit")
+
+
+def test_a_split_file_with_a_byte_order_mark_reads_and_one_not_utf8_is_an_error_naming_it(data_dir):
+    """Windows editors' "UTF-8 with BOM": the mark is not part of the first name (it read as a
+    missing motion whose name looked right)."""
+    train = data_dir / "train.txt"
+    names = train.read_text().split()
+    train.write_bytes(b"\xef\xbb\xbf" + train.read_bytes().replace(b"\n", b"\r\n"))
+    dm = make_dm(data_dir)
+    dm.setup("fit")
+    assert dm.dataset("train").names == names
+    train.write_bytes(b"\xff\xfe" + "\n".join(names).encode("utf-16-le"))
+    with pytest.raises(MotionDataError, match=r"split file .*train.txt is not UTF-8 text"):
+        make_dm(data_dir).setup("fit")
+
+
+def test_kit_features_under_the_humanml3d_dim_are_told_to_use_data_kit(tmp_path):
+    write_motion_dir(tmp_path, dim=251)
+    with pytest.raises(MotionDataError, match=r"have 251 features .*; use data=kit or point data.data_dir"):
+        make_dm(tmp_path, feature_dim=263).setup("fit")
 
 
 def test_files_of_another_feature_dim_than_feature_dim_are_an_error_naming_both(data_dir):
