@@ -284,12 +284,15 @@ def test_a_resume_that_names_no_run_and_a_new_run_into_a_run_dir_are_refused_tou
         f"hydra.run.dir={run / 'checkpoints'}": f"lies inside the run {run} (config.yaml there); nothing was changed",
         f"ckpt_path={tmp_path / 'nowhere.ckpt'}": f"checkpoint {tmp_path / 'nowhere.ckpt'} does not exist",
     }
-    ran = commands.together(
+    calls = [
         *(("motion-rvq-train", "debug=smoke", "trainer.max_steps=1", arg) for arg in list(cases)[:-1]),
         ("motion-rvq-train", f"resume={run}", list(cases)[-1]),  # a refused resume of the run itself
         ("motion-rvq-train", "-m", f"resume={run}"),  # resume= in a sweep: not how a sweep continues
-        check=False,
-    )
+    ]
+    # those into the run itself one at a time: at once, one would find the run's lock held by another
+    into_run = {i for i, call in enumerate(calls) if call[-1] in (f"hydra.run.dir={run}", list(cases)[-1])}
+    elsewhere = iter(commands.together(*(c for i, c in enumerate(calls) if i not in into_run), check=False))
+    ran = [commands(*c, check=False) if i in into_run else next(elsewhere) for i, c in enumerate(calls)]
     cases["-m"] = f"resume={run}: continues one run, not the jobs of a -m sweep"
     for (arg, expected), proc in zip(cases.items(), ran, strict=True):
         lines = [line for line in proc.stderr.splitlines() if line.strip()]
