@@ -474,3 +474,17 @@ def test_the_fused_adamw_skips_a_non_finite_step_on_the_device_and_the_check_nam
     loop = torch.optim.AdamW(params, lr=0.1, foreach=False)
     with pytest.raises(NonFiniteLossError, match="not finite at step 7: loss=inf"):
         plain.before_update(loop, 7, {"loss": torch.tensor(float("inf"))}, on_device=True)
+
+
+def test_metrics_json_has_the_final_figures_of_the_layers_the_final_step_used(commands):
+    """Quantization dropout at every step (p=1): the final step used 4 of 6 layers (this seed),
+    and metrics.json has those layers' train/*_q{i} only, not the values that Lightning keeps
+    of the others from an earlier step."""
+    ran = commands("motion-rvq-train", "debug=smoke", "trainer.max_steps=3", "model.quantization_dropout=1.0")
+    final = metrics(ran.run_dir)
+    active = final["train/active_quantizers"]
+    layers = {
+        int(k.rsplit("_q", 1)[1]) for k in final if k.startswith(("train/perplexity_q", "train/usage_q"))
+    }
+    assert active == 4 and layers == set(range(4))
+    assert {f"val/perplexity_q{i}" for i in range(6)} <= final.keys()  # validation uses every layer

@@ -6,6 +6,7 @@ from __future__ import annotations
 import atexit
 import math
 import random
+import re
 from pathlib import Path
 from typing import Any
 
@@ -87,9 +88,24 @@ class MetricsJson(L.Callback):
 
     def collect(self, trainer: L.Trainer) -> dict[str, Any]:
         return {
-            **scalar_metrics(self.train_metrics, ("train/",)),
+            **latest_layers(scalar_metrics(self.train_metrics, ("train/",))),
             **scalar_metrics(trainer.callback_metrics, ("val/",)),
         }
+
+
+def latest_layers(train: dict[str, float]) -> dict[str, float]:
+    """The step's `train/*` figures without those of the quantizer layers that quantization
+    dropout left out of it (`train/<name>_q<i>` for i >= `train/active_quantizers`): Lightning
+    keeps each such value from the last step that used the layer, which is not this step's."""
+    active = train.get("train/active_quantizers")
+    if active is None:
+        return train
+    out = {}
+    for key, value in train.items():
+        match = re.search(r"_q(\d+)$", key)
+        if match is None or int(match.group(1)) < active:
+            out[key] = value
+    return out
 
 
 class ValidateAtEnd(L.Callback):
