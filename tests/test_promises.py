@@ -457,3 +457,17 @@ def test_model_compile_true_uses_inductor_on_the_cpu_with_the_same_outputs(tmp_p
         assert any((tmp_path / "inductor").rglob("*.py"))  # and inductor wrote their kernels
     finally:
         torch._dynamo.reset()
+
+
+def test_any_lightning_trainer_argument_is_set_as_trainer_arg(commands, tiny_training):
+    """The README's `trainer.<arg>=` for a Trainer argument that conf/trainer does not list (no
+    `+` needed); a key that is no Trainer argument is still one line and exit code 2."""
+    ran, bad = commands.together(
+        ("motion-rvq-train", *tiny_training, "trainer.max_steps=4", "trainer.accumulate_grad_batches=2"),
+        ("motion-rvq-train", *tiny_training, "trainer.max_stepz=4"),
+        check=False,
+    )
+    assert ran.returncode == 0, ran.stderr[-3000:]
+    assert "accumulate_grad_batches: 2\n" in (ran.run_dir / "config.yaml").read_text()
+    assert json.loads((ran.run_dir / "metrics.json").read_text())["step"] == 4
+    assert bad.returncode == 2 and "unknown key 'max_stepz' in trainer" in bad.stderr

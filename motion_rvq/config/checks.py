@@ -145,10 +145,14 @@ def _check_data_dir(data: dict[str, Any], cfg: DictConfig) -> None:
     )
 
 
-def check_overrides(config_dir: str, config_name: str, argv: list[str]) -> str | None:
+def check_overrides(
+    config_dir: str, config_name: str, argv: list[str], trainer_args: list[str] | None = None
+) -> str | None:
     """The one-line problem with the command line's overrides, or None when Hydra may compose: a
     `key=value` whose key is not in the config, a `group=option` not in the group (sweeps `a,b`
-    too). Flags other than -m are left to Hydra."""
+    too). Flags other than -m are left to Hydra. `trainer.<arg>=` for a Lightning Trainer
+    argument that the config does not set is no problem: it is appended to `trainer_args`, for
+    the caller to add (as `+trainer.<arg>=`)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -191,6 +195,9 @@ def check_overrides(config_dir: str, config_name: str, argv: list[str]) -> str |
     for text, key in plain:
         if OmegaConf.select(cfg, key, default=_MISSING, throw_on_missing=False) is _MISSING:
             parent, _, leaf = key.rpartition(".")
+            if trainer_args is not None and parent == "trainer" and leaf in trainer_parameters():
+                trainer_args.append(text)
+                continue
             node = OmegaConf.select(cfg, parent) if parent else cfg
             if isinstance(node, DictConfig):
                 where, has = parent or "the config", ", ".join(str(k) for k in node)
@@ -204,15 +211,24 @@ def check_overrides(config_dir: str, config_name: str, argv: list[str]) -> str |
 _MISSING = object()
 
 
+def trainer_parameters() -> set[str]:
+    """The arguments of Lightning's Trainer (what `trainer.<arg>=` may set)."""
+    import lightning as L
+
+    return set(inspect.signature(L.Trainer.__init__).parameters) - {"self"}
+
+
 def checked_hydra_main(command: str, config_dir: str, config_name: str, main: Any) -> None:
     """Run the Hydra app `main` after `check_overrides`: a bad key or group option on the
     command line is one line on stderr and exit code 2. Ctrl-C where Hydra itself runs (between
     a sweep's jobs, composing the config) is one line and exit code 130, not a traceback; the
     jobs stop on it themselves (a run records it, a sweep stops)."""
-    problem = check_overrides(config_dir, config_name, sys.argv[1:])
+    added: list[str] = []
+    problem = check_overrides(config_dir, config_name, sys.argv[1:], added)
     if problem:
         print(f"{command}: bad override {problem}", file=sys.stderr)
         sys.exit(2)
+    sys.argv = [f"+{arg}" if arg in added else arg for arg in sys.argv]  # any Trainer argument
     try:
         main()
     except KeyboardInterrupt:
