@@ -94,6 +94,9 @@ def test_each_model_key_out_of_range_is_named_with_its_value(composed, override,
         ("callbacks.checkpoint.every_n_train_steps=-5", "callbacks.checkpoint.every_n_train_steps=-5"),
         ("resume_fallback=maybe", "resume_fallback='maybe'"),
         ("seed=-1", "seed=-1"),
+        ("logger.name=../../tb", "logger.name='../../tb': expected a directory name"),
+        ("logger.name=", "logger.name="),
+        ("+logger.foo=1", "logger.foo=1: unknown key"),
     ],
 )
 def test_other_bad_values_and_added_unknown_keys_are_named(composed, override, needle):

@@ -463,11 +463,29 @@ def test_any_lightning_trainer_argument_is_set_as_trainer_arg(commands, tiny_tra
     """The README's `trainer.<arg>=` for a Trainer argument that conf/trainer does not list (no
     `+` needed); a key that is no Trainer argument is still one line and exit code 2."""
     ran, bad = commands.together(
-        ("motion-rvq-train", *tiny_training, "trainer.max_steps=4", "trainer.accumulate_grad_batches=2"),
+        (
+            "motion-rvq-train",
+            *tiny_training,
+            "trainer.max_steps=4",
+            "trainer.accumulate_grad_batches=2",
+            "logger.name=tb",
+        ),
         ("motion-rvq-train", *tiny_training, "trainer.max_stepz=4"),
         check=False,
     )
     assert ran.returncode == 0, ran.stderr[-3000:]
     assert "accumulate_grad_batches: 2\n" in (ran.run_dir / "config.yaml").read_text()
     assert json.loads((ran.run_dir / "metrics.json").read_text())["step"] == 4
+    assert f"tensorboard --logdir {ran.run_dir / 'tb'}\n" in ran.stdout and (ran.run_dir / "tb").is_dir()
     assert bad.returncode == 2 and "unknown key 'max_stepz' in trainer" in bad.stderr
+
+
+def test_paths_with_letters_outside_ascii_are_read_as_typed(commands, tiny_training, tmp_path):
+    """`ckpt_path=/home/zoë/...` as the README's commands write it: Hydra's grammar refuses such a
+    value unquoted (a lexer error); the commands quote it for Hydra."""
+    here = tmp_path / "zoë"
+    run = commands("motion-rvq-train", *tiny_training, "trainer.max_steps=2", cwd=here).run_dir
+    evaluated = commands("motion-rvq-eval", f"ckpt_path={run}/checkpoints/last.ckpt", cwd=here)
+    assert "eval.json" in evaluated.stdout and str(here) in evaluated.stdout
+    again = commands("motion-rvq-train", f"resume={run}", "trainer.max_steps=3", cwd=here)
+    assert json.loads((run / "metrics.json").read_text())["step"] == 3, again.stderr[-2000:]

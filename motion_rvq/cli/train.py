@@ -9,6 +9,7 @@ one job per run directory, `motion_rvq.runs.lock`'s.
 from __future__ import annotations
 
 import os
+import shlex
 import sys
 import time
 from collections.abc import Iterator
@@ -56,7 +57,7 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 60 else f"{seconds / 60:.1f} min"
 
 
-def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
+def _summary(result: dict[str, Any], run_dir: Path, took: float, logger_name: str = "tensorboard") -> str:
     """The closing lines: where everything is, and what the two figures measure."""
 
     def figure(key: str) -> str:
@@ -73,7 +74,7 @@ def _summary(result: dict[str, Any], run_dir: Path, took: float) -> str:
         )
     lines += [
         f"  checkpoints:  {run_dir / CHECKPOINT_DIR}",
-        f"  tensorboard:  tensorboard --logdir {run_dir / 'tensorboard'}",
+        f"  tensorboard:  tensorboard --logdir {shlex.quote(str(run_dir / logger_name))}",
         f"  metrics:      {run_dir / METRICS_FILE}",
     ]
     return "\n".join(lines)
@@ -171,7 +172,7 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
         stop_the_sweep_on(name, in_sweep)
         return None
     if launched_as_rank_zero():
-        print(_summary(result, run_dir, time.perf_counter() - start))
+        print(_summary(result, run_dir, time.perf_counter() - start, str(cfg.logger.name)))
     if result.get("signal"):  # in the final figures: the run is complete, the figures cut short
         print(f"motion-rvq-train: {result['note']}", file=sys.stderr)
         stop_the_sweep_on(result["signal"], in_sweep)

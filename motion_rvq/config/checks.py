@@ -45,6 +45,7 @@ def validate_config(cfg: DictConfig) -> None:
     schema.build(schema.LossConfig, _section(cfg, "loss"))
     schema.build(schema.OptimConfig, _section(cfg, "optim"))
     _check_trainer(_section(cfg, "trainer"))
+    schema.build(schema.LoggerConfig, _section(cfg, "logger"))
     callbacks = schema.build(schema.CallbacksConfig, _section(cfg, "callbacks"))
     evaluator = schema.build(schema.EvaluatorConfig, _section(cfg, "evaluator"))
     if callbacks.checkpoint.get("monitor") == FID_KEY and not evaluator.given:
@@ -211,6 +212,33 @@ def check_overrides(
 _MISSING = object()
 
 
+def quoted_if_needed(arg: str) -> str:
+    """`key=value` with the value quoted where Hydra's grammar cannot read it bare but can quoted:
+    a path with letters outside ASCII (`ckpt_path=/home/zoë/run/...`), which Hydra's lexer
+    refuses unquoted. Anything else is returned as it is."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    key, sep, value = arg.partition("=")
+    if arg.startswith("-") or not sep or not value or value[0] in "'\"[{(":
+        return arg
+    parser = OverridesParser.create()
+    try:
+        parser.parse_overrides([arg])
+        return arg
+    except HydraException:
+        pass
+    for quote in ("'", '"'):
+        if quote not in value:
+            quoted = f"{key}={quote}{value}{quote}"
+            try:
+                parser.parse_overrides([quoted])
+                return quoted
+            except HydraException:
+                return arg
+    return arg
+
+
 def trainer_parameters() -> set[str]:
     """The arguments of Lightning's Trainer (what `trainer.<arg>=` may set)."""
     import lightning as L
@@ -223,6 +251,7 @@ def checked_hydra_main(command: str, config_dir: str, config_name: str, main: An
     command line is one line on stderr and exit code 2. Ctrl-C where Hydra itself runs (between
     a sweep's jobs, composing the config) is one line and exit code 130, not a traceback; the
     jobs stop on it themselves (a run records it, a sweep stops)."""
+    sys.argv = [sys.argv[0], *map(quoted_if_needed, sys.argv[1:])]
     added: list[str] = []
     problem = check_overrides(config_dir, config_name, sys.argv[1:], added)
     if problem:

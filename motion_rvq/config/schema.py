@@ -189,6 +189,17 @@ class CallbacksConfig(Checked):
     )})  # fmt: skip
 
 
+@dataclass
+class LoggerConfig(Checked):
+    """TensorBoard's event files go to <run dir>/<name>/: one directory name, in the run directory."""
+
+    section = "logger"
+    name: Any = field(default="tensorboard", metadata={"check": that(
+        lambda v: isinstance(v, str) and v not in ("", ".", "..") and "/" not in v and "\\" not in v,
+        "expected a directory name (the event files go into <run dir>/<name>/)",
+    )})  # fmt: skip
+
+
 _BOOL = {"check": that(lambda value: value in (None, True, False), "expected true or false")}
 _PATH = {
     "check": that(lambda value: isinstance(value, str) and value != "", "expected a path", optional=True)

@@ -255,6 +255,10 @@ def quiet_lightning_tips() -> None:
     warnings.filterwarnings(
         "ignore", message=".*overridden `on_before_batch_transfer` in `LightningModule`.*"
     )
+    # the step's scalars go to TensorBoard at every step whatever log_every_n_steps says
+    warnings.filterwarnings(
+        "ignore", message=r".*is smaller than the logging interval Trainer\(log_every_n_steps.*"
+    )
     # a resumed run writes into its own checkpoints/ (a new run into a used directory is refused)
     warnings.filterwarnings("ignore", message=r".*Checkpoint directory .* exists and is not empty.*")
 
