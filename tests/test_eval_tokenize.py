@@ -181,3 +181,40 @@ def test_a_truncated_checkpoint_gives_one_line_naming_the_file(refused):
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and str(truncated) in lines[0] and "cannot be read" in lines[0]
     assert not (refused["out_dir"] / "index.json").exists()
+
+
+def test_eval_sweeps_its_splits_one_eval_at_a_time_per_directory_and_keeps_a_runs_record(
+    trained, smoke_run, commands, tmp_path
+):
+    """`motion-rvq-eval -m split=val,test` ends with the evals it wrote (it said "0 of 2 jobs
+    completed" and exited 1, counting metrics.json); two evals started into one directory at
+    (the lock of one held): the other is refused (they overwrote each other's); an eval
+    into a training run's directory leaves that run's .hydra/ as it was."""
+    from shared_runs import copy_run
+
+    from motion_rvq.runs.lock import RunLock
+
+    ckpt = trained["ckpt"]
+    swept = commands("motion-rvq-eval", "-m", f"ckpt_path={ckpt}", "split=val,test", "repeats=1")
+    (sweep_dir,) = [p.relative_to(swept.cwd) for p in (swept.cwd / "multirun").glob("*/*")]
+    assert f"sweep {sweep_dir}: 2 of 2 evals written\n" in swept.stdout
+    assert [json.loads((swept.cwd / sweep_dir / j / "eval.json").read_text())["split"] for j in "01"] == [
+        "val",
+        "test",
+    ]
+    same = tmp_path / "eval"
+    lock = RunLock(same)  # as another eval into it holds it while it runs
+    lock.take()
+    try:
+        refused = commands(
+            "motion-rvq-eval", f"ckpt_path={ckpt}", "repeats=1", f"hydra.run.dir={same}", check=False
+        )
+    finally:
+        lock.release()
+    assert refused.returncode == 1 and f"{same} is in use by another run" in refused.stderr
+    assert not (same / "eval.json").exists()
+    run = copy_run(smoke_run[1], tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in (run / ".hydra").glob("*.yaml")}
+    commands("motion-rvq-eval", f"ckpt_path={ckpt}", "repeats=1", f"hydra.run.dir={run}")
+    assert (run / "eval.json").is_file()
+    assert {p.name: p.read_bytes() for p in (run / ".hydra").glob("*.yaml")} == before

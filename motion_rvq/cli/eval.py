@@ -26,12 +26,15 @@ from datamodules.datamodule import MotionDataWarning
 from motion_rvq.atomic import save_json_atomic
 from motion_rvq.cli.common import CONFIG_DIR, fail, require
 from motion_rvq.config.checks import checked_hydra_main
+from motion_rvq.config.resolvers import RUN_CONFIG
 from motion_rvq.config.schema import EvaluatorConfig, build
 from motion_rvq.eval_set import TEXTS_DIR, eval_set
 from motion_rvq.evaluator import evaluator_files, load_evaluator, meta_std_warning, std_ratios
 from motion_rvq.inference import load_tokenizer, resolve_device
 from motion_rvq.protocol import EvalConfigError, evaluate_motions, read_eval_split
 from motion_rvq.runs.data import choose_data, describe_data, make_datamodule
+from motion_rvq.runs.lock import holding
+from motion_rvq.runs.resume import restore_hydra_record
 from motion_rvq.training.logging import quiet_lightning_tips
 
 
@@ -166,7 +169,16 @@ def main(cfg: DictConfig) -> float | None:
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
     try:
-        result = run_eval(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.runtime.choices.get("data"))
+        # one eval at a time in a directory (two started in the same second share one); one into a
+        # training run's directory leaves that run's .hydra/ as its first session wrote it
+        with holding(run_dir, "motion-rvq-eval", who="an eval"):
+            try:
+                result = run_eval(
+                    cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.runtime.choices.get("data")
+                )
+            finally:
+                if (run_dir / RUN_CONFIG).is_file():
+                    restore_hydra_record(run_dir)
     except Exception as e:
         fail("motion-rvq-eval", e, run_dir)
     print(_summary(result, run_dir))

@@ -161,6 +161,8 @@ class SweepStatus(Callback):
         sweep_dir = Path(config.hydra.sweep.dir)
         if not sweep_dir.is_dir():
             return
+        if config.hydra.job.get("config_name") == "eval":  # motion-rvq-eval -m: no metrics.json
+            return evals_written(sweep_dir)
         jobs = sweep_jobs(sweep_dir)
         failed = sum(j.failed for j in jobs)
         print(
@@ -174,3 +176,16 @@ class SweepStatus(Callback):
                 file=sys.stderr,
             )
             sys.exit(1)
+
+
+def evals_written(sweep_dir: Path) -> None:
+    """The end of `motion-rvq-eval -m`: how many of its jobs wrote their eval.json (exit code 1
+    when one did not)."""
+    jobs = [path.parent.parent for path in sweep_dir.glob("*/.hydra/overrides.yaml")]
+    missing = sorted((j.name for j in jobs if not (j / "eval.json").is_file()), key=_natural_key)
+    print(
+        f"sweep {sweep_dir}: {len(jobs) - len(missing)} of {len(jobs)} evals written"
+        + (f"; none in {', '.join(missing)} (see its error.log)" if missing else "")
+    )
+    if missing:
+        sys.exit(1)
