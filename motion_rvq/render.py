@@ -241,7 +241,8 @@ def animate_motions(
 
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    targets = [(out_path.with_suffix(".gif"), PillowWriter(fps=fps))]
+    gif = out_path if out_path.suffix.lower() == ".gif" else out_path.with_suffix(".gif")  # X.GIF as typed
+    targets = [(gif, PillowWriter(fps=fps))]
     if mp4 and FFMpegWriter.isAvailable():
         targets.append((out_path.with_suffix(".mp4"), FFMpegWriter(fps=fps, codec="libx264")))
     written = []

@@ -199,6 +199,24 @@ def test_bad_inputs_exit_non_zero_naming_the_problem(tmp_path, capsys, make, arg
     assert not (tmp_path / "o.gif").exists()
 
 
+def test_an_out_path_that_cannot_be_written_is_named_before_rendering_and_gif_keeps_its_case(
+    features_file, tmp_path, capsys
+):
+    """--out naming a directory, or under a file: one line (a traceback came after the whole
+    render); --out X.GIF writes X.GIF, not X.gif."""
+    path, _ = features_file
+    (tmp_path / "isdir.gif").mkdir()
+    (tmp_path / "afile").write_text("x")
+    for out, message in [
+        ("isdir.gif", "isdir.gif is a directory"),
+        ("afile/x.gif", "afile is a file, not a folder"),
+    ]:
+        assert render_main(["--features", str(path), "--out", str(tmp_path / out), "--no-mp4"]) == 2
+        assert message in capsys.readouterr().err
+    assert render_main(["--features", str(path), "--out", str(tmp_path / "X.GIF"), "--no-mp4"]) == 0
+    assert [p.name for p in tmp_path.glob("X.*")] == ["X.GIF"]
+
+
 def test_a_file_that_is_not_npy_is_named(tmp_path, capsys):
     (tmp_path / "x.npy").write_text("not an array")
     assert render_main(["--features", str(tmp_path / "x.npy"), "--out", str(tmp_path / "o.gif")]) != 0

@@ -212,12 +212,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_out(out: Path) -> None:
+    """RenderInputError, before anything is rendered, where `--out` cannot be written: it (or its
+    .mp4 beside it) is a directory, or a folder above it is a file."""
+    for path in (out.with_suffix(".gif"), out.with_suffix(".mp4")):
+        if path.is_dir():
+            raise RenderInputError(f"--out {out}: {path} is a directory; expected a .gif file path")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise RenderInputError(f"--out {out}: {parent} is a file, not a folder")
+            break
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: 0 when the GIF was written, 2 on a bad input (one line on stderr)."""
     args = build_parser().parse_args(argv)
     try:
         if args.out.suffix.lower() not in (".gif", ".mp4"):
             raise RenderInputError(f"--out {args.out}: expected a .gif path")
+        check_out(args.out)
         if args.fps is not None and not args.fps > 0:
             raise RenderInputError(f"--fps {args.fps}: must be positive")
         motions, titles, ckpt_fps = gather_motions(args)
