@@ -225,6 +225,15 @@ class MotionDataModule(LightningDataModule):
         """(D,) float32 Std used to normalise (a copy)."""
         return torch.from_numpy(self._reader.stats()[1].copy())
 
+    def use_statistics(self, mean: Any, std: Any, source: str) -> None:
+        """Normalise with these (D,) statistics (`source` says whose, in errors): the data's
+        Mean.npy/Std.npy are then neither read nor computed, nor its train split read for them
+        (eval and tokenize, which use a checkpoint's). Before setup."""
+        mean = np.asarray(torch.as_tensor(mean).cpu(), dtype=np.float32)
+        std = np.asarray(torch.as_tensor(std).cpu(), dtype=np.float32)
+        self._reader.dim, self._reader.dim_source = int(mean.shape[0]), source  # files of another: errors
+        self._reader.mean, self._reader.std = mean, std
+
     def dataset(self, role: str) -> MotionDataset:
         """The dataset of "train", "val" or "test", set up on first use."""
         if role not in self.splits:

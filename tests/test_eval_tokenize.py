@@ -218,3 +218,20 @@ def test_eval_sweeps_its_splits_one_eval_at_a_time_per_directory_and_keeps_a_run
     commands("motion-rvq-eval", f"ckpt_path={ckpt}", "repeats=1", f"hydra.run.dir={run}")
     assert (run / "eval.json").is_file()
     assert {p.name: p.read_bytes() for p in (run / ".hydra").glob("*.yaml")} == before
+
+
+def test_eval_needs_neither_the_datas_train_split_nor_its_statistics(trained, commands, tmp_path):
+    """A directory with the test split only (no train.txt, no Mean.npy/Std.npy): eval normalises
+    with the checkpoint's statistics, so it reads no train split for the data's and writes none
+    into the user's directory (it failed: train.txt not found)."""
+    source, data = trained["data"] / "synthetic", tmp_path / "test-only"
+    (data / "new_joint_vecs").mkdir(parents=True)
+    names = (source / "test.txt").read_text().split()
+    for name in names:
+        shutil.copy(source / "new_joint_vecs" / f"{name}.npy", data / "new_joint_vecs")
+    shutil.copy(source / "test.txt", data)
+    ran = commands("motion-rvq-eval", f"ckpt_path={trained['ckpt']}", "data=humanml3d", f"data.data_dir={data}",
+                   "repeats=1")  # fmt: skip
+    result = json.loads((ran.run_dir / "eval.json").read_text())
+    assert result["num_motions"] == len(names) and math.isfinite(result["mpjpe_mm"])
+    assert sorted(p.name for p in data.iterdir()) == ["new_joint_vecs", "test.txt"]

@@ -58,6 +58,7 @@ def run_eval(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", MotionDataWarning)
         dm = make_datamodule(cfg)
+        dm.use_statistics(tokenizer.mean, tokenizer.std, f"the checkpoint {ckpt_path}")  # not the data's
         split = read_eval_split(dm, str(cfg.split))
     skipped = [str(w.message) for w in caught if issubclass(w.category, MotionDataWarning)]
     for message in skipped:
