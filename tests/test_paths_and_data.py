@@ -508,9 +508,14 @@ def test_a_checkpoint_path_that_is_no_checkpoint_file_is_named_for_what_it_is(tr
         CheckpointError, match=r"is a directory: expected a \.ckpt file .*checkpoints/last\.ckpt"
     ):
         load_tokenizer(run_dir)
+    with pytest.raises(CheckpointError, match=rf"\(such as {run_dir / 'checkpoints' / 'last.ckpt'}\)"):
+        load_tokenizer(run_dir / "checkpoints")  # not checkpoints/checkpoints/last.ckpt
     (tmp_path / "notes.txt").write_text("hello\n")
-    with pytest.raises(CheckpointError, match=r"neither a zip-format torch file nor a legacy torch pickle"):
-        load_tokenizer(tmp_path / "notes.txt")
+    for text in (tmp_path / "notes.txt", run_dir / "config.yaml", run_dir / "metrics.json"):  # never "pickle"
+        with pytest.raises(
+            CheckpointError, match=r"neither a zip-format torch file nor a legacy torch pickle"
+        ):
+            load_tokenizer(text)
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match=r"device='cuda': no CUDA device is available here"):
             resolve_device("cuda")

@@ -58,9 +58,10 @@ def load_checkpoint(
     """
     path = Path(path)
     if path.is_dir():
+        inside = path if path.name == CHECKPOINT_DIR else path / CHECKPOINT_DIR  # a run's, or its run's
         raise CheckpointError(
             f"checkpoint {path} is a directory: expected a .ckpt file written by motion-rvq-train "
-            f"(such as {path / CHECKPOINT_DIR / LAST_CKPT})"
+            f"(such as {inside / LAST_CKPT})"
         )
     if not path.is_file():
         raise CheckpointError(
@@ -70,7 +71,9 @@ def load_checkpoint(
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
         reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        if "weights_only" in str(e) or "Unsupported global" in str(e):
+        if not _torch_file_start(path):  # a config.yaml, a metrics.json: no pickle in it at all
+            reason = "it is neither a zip-format torch file nor a legacy torch pickle"
+        elif "weights_only" in str(e) or "Unsupported global" in str(e):
             reason = (
                 "it needs pickle to load (arbitrary objects, not only tensors and primitives); "
                 "motion-rvq never loads pickled checkpoints"
@@ -80,8 +83,6 @@ def load_checkpoint(
                 f"checkpoint {path} cannot be loaded onto {map_location}: no CUDA device is available "
                 "here (use the CPU: device=cpu, or map_location='cpu')"
             ) from None
-        elif not _torch_file_start(path):
-            reason = "it is neither a zip-format torch file nor a legacy torch pickle"
         raise CheckpointError(
             f"checkpoint {path} cannot be read: {reason} (truncated, corrupted or not a "
             "motion-rvq checkpoint)"
