@@ -163,12 +163,16 @@ def refused(trained, commands, tmp_path_factory) -> dict:
             "out_dir": out_dir}  # fmt: skip
 
 
-def test_missing_ckpt_path_is_a_clear_error(refused, compose, tmp_path):
+def test_missing_ckpt_path_and_an_unknown_protocol_are_clear_errors(refused, trained, compose, tmp_path):
     from motion_rvq.cli.eval import run_eval
     from motion_rvq.protocol import EvalConfigError
 
     with pytest.raises(EvalConfigError, match="ckpt_path is required"):
         run_eval(compose("eval", "data=synthetic"), tmp_path)
+    with pytest.raises(EvalConfigError, match=r"^eval.protocol='foo': expected auto or one of mpjpe, momask"):
+        run_eval(
+            compose("eval", f"ckpt_path={trained['ckpt']}", "eval.protocol=foo"), tmp_path
+        )  # no evaluator
     missing, proc = refused["missing"], refused["eval"]
     assert proc.returncode != 0
     lines = [line for line in proc.stderr.splitlines() if line.strip()]

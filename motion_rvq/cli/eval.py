@@ -31,7 +31,7 @@ from motion_rvq.config.schema import EvaluatorConfig, build
 from motion_rvq.eval_set import TEXTS_DIR, eval_set
 from motion_rvq.evaluator import evaluator_files, load_evaluator, meta_std_warning, std_ratios
 from motion_rvq.inference import load_tokenizer, resolve_device
-from motion_rvq.protocol import EvalConfigError, evaluate_motions, read_eval_split
+from motion_rvq.protocol import PROTOCOLS, EvalConfigError, evaluate_motions, read_eval_split
 from motion_rvq.runs.data import choose_data, describe_data, make_datamodule
 from motion_rvq.runs.lock import holding
 from motion_rvq.runs.resume import restore_hydra_record
@@ -72,6 +72,8 @@ def run_eval(
     protocol = str(OmegaConf.select(cfg, "eval.protocol", default="auto"))
     if protocol == "auto":
         protocol = "momask" if settings.given else "mpjpe"
+    if protocol not in PROTOCOLS:  # before the evaluator is asked for: that is not what is wrong
+        raise EvalConfigError(f"eval.protocol={protocol!r}: expected auto or one of {', '.join(PROTOCOLS)}")
     evaluator, motions, extra = None, split.motions, {}
     if protocol != "mpjpe":
         evaluator, motions, extra = _evaluator_inputs(settings, protocol, tokenizer, dm, split)
