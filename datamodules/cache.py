@@ -134,8 +134,7 @@ def build_cached(
     expected = expected_manifest(builder, version, params, source_fingerprint, code_files)
     if is_complete(data_dir, expected):
         return data_dir
-    data_dir.parent.mkdir(parents=True, exist_ok=True)
-    with _exclusive_lock(lock_path(data_dir)):
+    with _exclusive_lock(lock_path(data_dir), f"the {builder} data in {data_dir}"):
         if is_complete(data_dir, expected):  # another process built it while we waited
             return data_dir
         _refuse_foreign_directory(data_dir, builder)
@@ -223,8 +222,16 @@ def lock_path(data_dir: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _exclusive_lock(path: Path) -> Iterator[None]:
-    with open(path, "a+b") as handle:
+def _exclusive_lock(path: Path, building: str) -> Iterator[None]:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(path, "a+b")  # closed by the with below
+    except PermissionError as e:
+        raise PermissionError(
+            f"cannot build {building}: {e.filename or path.parent} is not writable; set "
+            "MOTION_RVQ_DATA_DIR (the data cache) or data.data_dir to a writable directory"
+        ) from None
+    with handle:
         if fcntl is not None:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
         try:

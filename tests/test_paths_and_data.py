@@ -566,3 +566,28 @@ def test_num_workers_auto_is_what_the_machine_has_and_an_integer_wins(compose):
         from datamodules import MotionDataModule
 
         MotionDataModule("unused", num_workers="many")
+
+
+def test_an_unwritable_data_cache_is_one_line_naming_it_and_the_setting(commands, tmp_path):
+    """MOTION_RVQ_DATA_DIR read-only, with the data not built there yet: one line naming the
+    folder and what to set (a PermissionError on its lock file said neither). As root, which
+    writes anywhere, the command runs without the capability that lets it (setpriv)."""
+    import subprocess
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    cache.chmod(0o555)
+    argv = commands.argv("motion-rvq-train", *TRAIN)
+    if os.geteuid() == 0:
+        if shutil.which("setpriv") is None:
+            pytest.skip("running as root without setpriv: a read-only folder is writable here")
+        argv = ["setpriv", "--bounding-set", "-dac_override,-dac_read_search", "--", *argv]
+    try:
+        ran = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                             env={**os.environ, "MOTION_RVQ_DATA_DIR": str(cache)})  # fmt: skip
+    finally:
+        cache.chmod(0o755)
+    assert ran.returncode == 1
+    line = one_line(ran.stderr)
+    assert f"cannot build the synthetic data in {cache / 'synthetic'}: {cache}" in line
+    assert "is not writable; set MOTION_RVQ_DATA_DIR (the data cache) or data.data_dir" in line
