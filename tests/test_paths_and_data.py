@@ -428,6 +428,10 @@ def test_a_checkpoint_copied_away_from_its_run_still_reads_its_own_data(compose,
     chosen, data = choose_data(cfg, tok, [f"ckpt_path={lone}"], "demo")
     assert chosen.data.data_dir == str(trained["data"]) and data.name == "synthetic"
     assert data.source == "the checkpoint's training data"
+    moved = [f"ckpt_path={lone}", f"data.data_dir={tmp_path}"]  # its config, another directory
+    chosen, data = choose_data(compose("eval", *moved, outside_run=True), tok, moved, "demo")
+    assert chosen.data.data_dir == str(tmp_path)
+    assert data.source == "the checkpoint's data config, data.data_dir from the command line"
 
 
 def test_an_older_checkpoint_without_data_or_run_config_falls_back_to_the_default_saying_so(

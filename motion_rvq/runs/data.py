@@ -129,7 +129,10 @@ def choose_data(
     saved = tokenizer.config.get("data")
     if isinstance(saved, dict):  # written by motion-rvq-train into the checkpoint itself
         name = str(tokenizer.config.get("data_name") or own_name)
-        return _with_data(cfg, saved, keys), DataChoice(name, "the checkpoint's training data")
+        source = "the checkpoint's training data"
+        if "data.data_dir" in keys:  # its config, another directory: not what it trained on
+            source = "the checkpoint's data config, data.data_dir from the command line"
+        return _with_data(cfg, saved, keys), DataChoice(name, source)
     run = find_run_config(tokenizer)  # a checkpoint of an older version: its run's config.yaml
     if run is None:
         logging.getLogger(__name__).warning(
