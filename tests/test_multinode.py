@@ -434,10 +434,11 @@ def test_trainer_ddp_cpu_stops_on_a_signal_with_a_checkpoint_whoever_gets_it(
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
     try:
         deadline = time.monotonic() + HANG_GUARD_S
-        while not (probe_dir / "rank1.pid").exists():
+        pid_files = [probe_dir / f"rank{r}.pid" for r in (0, 1)]
+        while not all(p.is_file() and p.read_text().strip() for p in pid_files):  # both ranks training
             assert proc.poll() is None and time.monotonic() < deadline, "the ranks did not start training"
             time.sleep(0.05)
-        ranks = [int((probe_dir / f"rank{r}.pid").read_text()) for r in (0, 1)]
+        ranks = [int(p.read_text()) for p in pid_files]
         if who == "the launching process":
             proc.send_signal(signal.SIGTERM)
         elif who.startswith("the whole session"):
