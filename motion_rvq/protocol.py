@@ -68,12 +68,16 @@ class SplitMotions:
 
 
 def read_eval_split(dm: Any, split: str) -> SplitMotions:
-    """The motions the datamodule keeps for `split` (its length filters), raw from their files."""
+    """The motions the datamodule keeps for `split` (its length filters), raw from their files;
+    memory-mapped where the datamodule maps its own (`data.mmap=true`: a split larger than memory,
+    HumanML3D's train split for the final figure, is read crop by crop)."""
     if split not in SPLITS:
         raise EvalConfigError(f"split={split!r}: expected one of {', '.join(SPLITS)}")
     dataset = dm.dataset(split)
+    mmap = bool(getattr(dm, "mmap", False))
     motions = [
-        np.asarray(read_motion(motion_path(dm.data_dir, name)), dtype=np.float32) for name in dataset.names
+        np.asarray(read_motion(motion_path(dm.data_dir, name), mmap=mmap), dtype=np.float32)
+        for name in dataset.names
     ]
     return SplitMotions(dm.splits[split], list(dataset.names), motions)
 

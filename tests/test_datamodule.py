@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import mmap
 import subprocess
 import sys
 from pathlib import Path
@@ -243,6 +244,25 @@ def test_mmap_gives_identical_batches_to_in_memory(data_dir):
     assert_same_batches(epoch_batches(memory), epoch_batches(mapped))
     assert_same_batches(list(memory.val_dataloader()), list(mapped.val_dataloader()))
     assert torch.equal(memory.mean, mapped.mean) and torch.equal(memory.std, mapped.std)
+
+
+def test_the_protocols_raw_motions_are_mapped_where_the_datamodule_maps_its_own(data_dir):
+    """The final train-split figure and eval read a split raw; with mmap=True they map the files
+    (they read the whole split into memory: HumanML3D's train split, 3.4 GB, under a memory limit)."""
+    from motion_rvq.protocol import read_eval_split
+
+    memory, mapped = (read_eval_split(make_dm(data_dir, mmap=m), "train").motions for m in (False, True))
+
+    def is_mapped(array) -> bool:  # a view (of a view ...) of a memory map of the file
+        while array is not None:
+            if isinstance(array, (np.memmap, mmap.mmap)):
+                return True
+            array = getattr(array, "base", None)
+        return False
+
+    assert all(map(is_mapped, mapped)) and not any(map(is_mapped, memory))
+    for a, b in zip(memory, mapped, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 # ---------------------------------------------------------------------- resuming
