@@ -6,6 +6,7 @@ those of the model, the trainer and the datamodule, by their real constructors).
 
 from __future__ import annotations
 
+import functools
 import inspect
 import os
 import sys
@@ -156,14 +157,13 @@ def check_overrides(
     the caller to add (as `+trainer.<arg>=`)."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
 
     if any(a.startswith("-") and a not in ("-m", "--multirun") for a in argv):
         return None
     texts = [a for a in argv if not a.startswith("-")]
     try:
-        overrides = OverridesParser.create().parse_overrides(texts)
+        overrides = overrides_parser().parse_overrides(texts)
     except HydraException as e:
         return " ".join(str(e).split())
     root = Path(config_dir)
@@ -216,27 +216,27 @@ def quoted_if_needed(arg: str) -> str:
     """`key=value` with the value quoted where Hydra's grammar cannot read it bare but can quoted:
     a path with letters outside ASCII (`ckpt_path=/home/zoë/run/...`), which Hydra's lexer
     refuses unquoted. Anything else is returned as it is."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
 
     key, sep, value = arg.partition("=")
-    if arg.startswith("-") or not sep or not value or value[0] in "'\"[{(":
+    quote = next((q for q in ("'", '"') if q not in value), None)
+    if arg.startswith("-") or not sep or not value or value[0] in "'\"[{(" or quote is None:
         return arg
-    parser = OverridesParser.create()
-    try:
-        parser.parse_overrides([arg])
-        return arg
-    except HydraException:
-        pass
-    for quote in ("'", '"'):
-        if quote not in value:
-            quoted = f"{key}={quote}{value}{quote}"
-            try:
-                parser.parse_overrides([quoted])
-                return quoted
-            except HydraException:
-                return arg
+    for candidate in (arg, f"{key}={quote}{value}{quote}"):
+        try:
+            overrides_parser().parse_overrides([candidate])
+            return candidate
+        except HydraException:
+            continue
     return arg
+
+
+@functools.cache
+def overrides_parser() -> Any:
+    """Hydra's override parser, built once per command."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create()
 
 
 def trainer_parameters() -> set[str]:

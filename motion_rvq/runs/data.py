@@ -37,8 +37,10 @@ def data_choice(cfg: DictConfig) -> str:
     the data's builder or directory name outside Hydra."""
     from hydra.core.hydra_config import HydraConfig
 
-    choice = first_session_choice(Path(str(cfg.resume)), "data") if cfg.get("resume") else None
-    if choice is None and not cfg.get("resume") and HydraConfig.initialized():
+    choice = None
+    if cfg.get("resume"):
+        choice = first_session_choice(Path(str(cfg.resume)), "data")
+    elif HydraConfig.initialized():
         choice = HydraConfig.get().runtime.choices.get("data")
     return data_label(cfg.data, choice)
 

@@ -265,27 +265,28 @@ def ctrl_c(error: BaseException) -> bool:
     return type(error) is SystemExit and error.code == 1 and isinstance(error.__context__, KeyboardInterrupt)
 
 
+def read_record(metrics_path: Path) -> dict[str, Any] | None:
+    """metrics.json as a dict, or None where it is missing or unreadable."""
+    try:
+        record = json.loads(metrics_path.read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
 def records_a_run(metrics_path: Path) -> bool:
     """Whether metrics.json is the record of a run that ran (completed, interrupted, running),
     which a command refused before training (a bad ckpt_path, say) must not replace."""
-    try:
-        record = json.loads(metrics_path.read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(record, dict) and record.get("status") != "failed"
+    record = read_record(metrics_path)
+    return record is not None and record.get("status") != "failed"
 
 
 def recorded_since(metrics_path: Path, step: int) -> bool:
-    """Whether metrics.json already records this stop: "interrupted" at `step` or later (written by
-    the ranks that ddp_spawn started, which the launching process must not overwrite)."""
-    try:
-        record = json.loads(metrics_path.read_text())
-    except (OSError, ValueError):
-        return False
+    """Whether metrics.json already records this stop: "interrupted" at `step` or later, which the
+    launching process must not overwrite with an earlier step."""
+    record = read_record(metrics_path)
     return (
-        isinstance(record, dict)
-        and record.get("status") == "interrupted"
-        and int(record.get("step", -1)) >= step
+        record is not None and record.get("status") == "interrupted" and int(record.get("step", -1)) >= step
     )
 
 
