@@ -4,6 +4,7 @@ the same numbers compiled and eager, and no value read back from the device insi
 from __future__ import annotations
 
 import copy
+import shutil
 import traceback
 
 import lightning as L
@@ -90,16 +91,28 @@ def test_compiled_and_eager_steps_give_the_same_outputs_gradients_and_codebooks(
     # Compiled, the networks run torch's convolution modules; eager, on the CPU, the row layout,
     # which tests/test_fastconv.py holds to them. Here eager takes the modules too.
     with rowconv.disabled():
-        compiled_and_eager_steps_agree()
+        compiled_and_eager_steps_agree("aot_eager", depths=(4, 2, 3))
 
 
-def compiled_and_eager_steps_agree() -> None:
+@pytest.mark.skipif(
+    not any(shutil.which(c) for c in ("g++", "c++", "clang++")), reason="inductor needs a C++ compiler"
+)
+def test_the_step_inductor_compiles_gives_eagers_codebooks_and_restarts():
+    # model.compile=true as users set it, through the module's own torch.compile call: inductor's
+    # scatter for the EMA sums and its own random numbers each made the codebooks drift from eager
+    with rowconv.disabled():
+        compiled_and_eager_steps_agree("inductor", depths=(4, 4, 3), encode=False)
+
+
+def compiled_and_eager_steps_agree(backend: str, depths: tuple[int, ...], encode: bool = True) -> None:
     torch._dynamo.reset()
     eager = initialised_module()
     compiled = copy.deepcopy(eager)
-    compiled_step = torch.compile(compiled._model_step, backend="aot_eager", fullgraph=True)
+    compiled.compile_backend = backend
+    compiled.configure_model()
+    compiled_step = compiled._compiled_step
     restarted_total = 0
-    for step, depth in enumerate((4, 2, 3), start=1):
+    for step, depth in enumerate(depths, start=1):
         motion, mask = batch(step)
         results = []
         for module, fn in ((eager, eager._model_step), (compiled, compiled_step)):
@@ -122,6 +135,8 @@ def compiled_and_eager_steps_agree() -> None:
         for name in b0:
             torch.testing.assert_close(b1[name].float(), b0[name].float(), rtol=1e-5, atol=1e-5, msg=name)
     assert restarted_total > 0, "restarts should be in play"
+    if not encode:
+        return
     motion, mask = batch(9)
     eager.model.eval()
     compiled.model.eval()

@@ -75,13 +75,40 @@ def code_counts(idx: Tensor, num_codes: int) -> Tensor:
     return counts.index_add_(0, idx, torch.ones(idx.shape, dtype=torch.float32, device=idx.device))
 
 
+def _scattered_sums(x: Tensor, idx: Tensor, num_codes: int) -> Tensor:
+    return x.new_zeros((num_codes, x.shape[1])).index_add_(0, idx, x)
+
+
+def _scattered_sums_shape(x: Tensor, idx: Tensor, num_codes: int) -> Tensor:
+    return x.new_empty((num_codes, x.shape[1]))
+
+
+# The scatter as an operator torch.compile calls as it is, never generates code for: inductor's
+# CPU code for it, fused with the residual update after it, put rows on the wrong codes with a
+# padded batch (torch 2.13; tests/test_compiled_step.py). torch < 2.4 has no custom operators:
+# compiled, it takes the one-hot matmul.
+if hasattr(torch.library, "custom_op"):
+    scattered_sums = torch.library.custom_op(
+        "motion_rvq::scattered_sums",
+        _scattered_sums,
+        mutates_args=(),
+        schema="(Tensor x, Tensor idx, int num_codes) -> Tensor",
+    )
+    scattered_sums.register_fake(_scattered_sums_shape)
+else:  # pragma: no cover
+    scattered_sums = None
+
+
 def add_code_sums_(sums: Tensor, x: Tensor, idx: Tensor, method: str = "index_add") -> Tensor:
     """sums (K, d) += the sum of the rows of x (M, d) assigned to each code by idx (M,).
 
     "index_add" scatters the rows (the fastest on CPU; on CUDA it adds with atomics, in no fixed
-    order); "one_hot" is a (K, M) @ (M, d) matmul, deterministic everywhere and M K d FLOP.
+    order; compiled, through the `scattered_sums` operator); "one_hot" is a (K, M) @ (M, d)
+    matmul, deterministic everywhere and M K d FLOP.
     """
     if method == "index_add":
+        if torch.compiler.is_compiling():
+            return sums.add_(scattered_sums(x, idx, sums.shape[0]))
         return sums.index_add_(0, idx, x)
     if method == "one_hot":
         one_hot = torch.nn.functional.one_hot(idx, sums.shape[0]).to(x.dtype)
@@ -89,9 +116,12 @@ def add_code_sums_(sums: Tensor, x: Tensor, idx: Tensor, method: str = "index_ad
     raise ValueError(f"sums method {method!r}: expected one of {', '.join(SUMS_METHODS)}")
 
 
-def default_sums_method(device: torch.device) -> str:
-    """The EMA sums' method for a device: the one-hot matmul where torch is asked for
-    deterministic algorithms on CUDA, else index_add (benchmarks/bench_quantizer.py measures both)."""
+def default_sums_method(device: torch.device, compiling: bool = False) -> str:
+    """The EMA sums' method: the one-hot matmul on CUDA where torch is asked for deterministic
+    algorithms, and compiled where torch has no custom operators; else index_add
+    (benchmarks/bench_quantizer.py measures both)."""
+    if compiling and scattered_sums is None:
+        return "one_hot"
     if device.type == "cuda" and torch.are_deterministic_algorithms_enabled():
         return "one_hot"
     return "index_add"
@@ -365,7 +395,7 @@ def _search(x: Tensor, padded: Tensor | None, layers, tables, *, need_grad: bool
     commits = [x.new_zeros(()) for _ in layers]
     rows = score_block_rows(m, k, x.device)
     compiling = torch.compiler.is_compiling()
-    sums_method = default_sums_method(x.device)
+    sums_method = default_sums_method(x.device, compiling)
     for start in range(0, m, rows):
         stop = min(start + rows, m)
         block = r[start:stop]

@@ -189,8 +189,10 @@ class RVQVAEModule(L.LightningModule):
             return
         world = self._trainer.world_size if self._trainer is not None else 1
         allow_recompiles(4 * (self.model.num_quantizers + 1))
+        # inductor's own random numbers (the restarts' draw) differ from eager's: take torch's
+        options = {"fallback_random": True} if self.compile_backend == "inductor" else None
         self._compiled_step = torch.compile(
-            self._model_step, backend=self.compile_backend, fullgraph=world == 1
+            self._model_step, backend=self.compile_backend, fullgraph=world == 1, options=options
         )
 
     # ------------------------------------------------------------------ shared
