@@ -148,8 +148,10 @@ class MotionDataModule(LightningDataModule):
         for key, minimum in (("batch_size", 1), ("num_workers", 0), ("window_length", 1), ("min_length", 1),
                              ("pad_multiple", 1), ("seed", 0)):  # fmt: skip
             _check_int(key, locals()[key], minimum)
-        _check_int("max_length", max_length, min_length)
-        _check_int("drop_longer_than", drop_longer_than, min_length, optional=True)
+        for key, value in (("max_length", max_length), ("drop_longer_than", drop_longer_than)):
+            _check_int(key, value, 1, optional=key == "drop_longer_than")
+            if value is not None and value < min_length:  # the relation named, not a bare bound
+                raise MotionDataError(f"data.{key}={value}: expected at least data.min_length={min_length}")
         _check_int("feature_dim", feature_dim, 1, optional=True)
         _check_choice("mode", mode, MODES)
         _check_choice("short_windows", short_windows, SHORT_WINDOWS)
