@@ -56,6 +56,7 @@ from datamodules.samplers import (
     LengthBucketBatchSampler,
     ResumableDataLoader,
     UnpaddedDistributedSampler,
+    default_num_workers,
 )
 from motion_rvq.checks import check_int
 from motion_rvq.features.layout import FeatureLayout, layout_for_dim
@@ -66,26 +67,11 @@ MODES = ("window", "motion")
 SHORT_WINDOWS = ("pad", "drop")
 BAD_FILE_POLICIES = ("error", "skip")
 BUCKET_BATCHES = 100  # mode="motion": sort by length within chunks of this many batches
-MAX_AUTO_WORKERS = 4  # num_workers="auto" uses at most this many loader processes
 _ROLES = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
 
 
 class MotionDataWarning(UserWarning):
     """Bad motion files were left out (on_bad_file="skip")."""
-
-
-def available_cpus() -> int:
-    """The CPUs this process may run on (its affinity mask, e.g. a SLURM or container limit)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
-def default_num_workers(limit: int = MAX_AUTO_WORKERS) -> int:
-    """Loader workers for num_workers="auto": one CPU left for the training process, at most
-    `limit` (4 keep the loaders far ahead of a training step), 0 on a single CPU."""
-    return max(0, min(limit, available_cpus() - 1))
 
 
 def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
@@ -243,6 +229,15 @@ class MotionDataModule(LightningDataModule):
         if role not in self._datasets:
             self.setup({"train": "fit", "val": "validate", "test": "test"}[role])
         return self._datasets[role]
+
+    def kept_names(self, role: str) -> list[str]:
+        """The names `role`'s split keeps (its length filters, bad files); what this call set up
+        for them is let go again (HumanML3D's normalised train split: 4 GB)."""
+        before = set(self._datasets)
+        names = list(self.dataset(role).names)
+        for new in set(self._datasets) - before:
+            del self._datasets[new]
+        return names
 
     # ------------------------------------------------------------------ Lightning hooks
 

@@ -1,4 +1,5 @@
-"""Seeded, resumable sampling: one permutation per epoch, length-bucketed batches, exact mid-epoch resume.
+"""Seeded, resumable sampling: one permutation per epoch, length-bucketed batches, exact mid-epoch resume;
+and the loader workers that num_workers="auto" takes.
 
 Every random choice is a pure function of (seed, epoch[, index]), never of global RNG state, so the
 same seed gives the same batches whatever the number of worker processes, and a resumed run can
@@ -10,11 +11,14 @@ The batch sampler yields lists of `(index, epoch)` keys: the epoch travels with 
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
 from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, RandomSampler, Sampler
+
+MAX_AUTO_WORKERS = 4  # num_workers="auto" uses at most this many loader processes
 
 ItemKey = tuple[int, int]  # (dataset index, epoch)
 _BATCH_STREAM, _ORDER_STREAM = 1, 0  # independent random streams drawn from (seed, epoch)
@@ -217,3 +221,17 @@ class ResumableDataLoader(DataLoader):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.batch_sampler.load_state_dict(state)
         self._consumed = None
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, e.g. a SLURM or container limit)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def default_num_workers(limit: int = MAX_AUTO_WORKERS) -> int:
+    """Loader workers for num_workers="auto": one CPU left for the training process, at most
+    `limit` (4 keep the loaders far ahead of a training step), 0 on a single CPU."""
+    return max(0, min(limit, available_cpus() - 1))

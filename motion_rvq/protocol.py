@@ -73,13 +73,12 @@ def read_eval_split(dm: Any, split: str) -> SplitMotions:
     HumanML3D's train split for the final figure, is read crop by crop)."""
     if split not in SPLITS:
         raise EvalConfigError(f"split={split!r}: expected one of {', '.join(SPLITS)}")
-    dataset = dm.dataset(split)
+    names = dm.kept_names(split)
     mmap = bool(getattr(dm, "mmap", False))
     motions = [
-        np.asarray(read_motion(motion_path(dm.data_dir, name), mmap=mmap), dtype=np.float32)
-        for name in dataset.names
+        np.asarray(read_motion(motion_path(dm.data_dir, name), mmap=mmap), dtype=np.float32) for name in names
     ]
-    return SplitMotions(dm.splits[split], list(dataset.names), motions)
+    return SplitMotions(dm.splits[split], names, motions)
 
 
 # --------------------------------------------------------------------------- crops

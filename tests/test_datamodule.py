@@ -265,6 +265,25 @@ def test_the_protocols_raw_motions_are_mapped_where_the_datamodule_maps_its_own(
         np.testing.assert_array_equal(a, b)
 
 
+def test_reading_a_split_raw_keeps_no_normalised_copy_it_made_and_leaves_one_in_use(data_dir):
+    """The final train-split figure read the raw train split while its datamodule held a normalised
+    copy of train and val: the run's peak memory rose by the split's size at the very end."""
+    import gc
+    import weakref
+
+    from motion_rvq.protocol import read_eval_split
+
+    dm = make_dm(data_dir)
+    motions = read_eval_split(dm, "train")
+    assert motions.names == list(make_dm(data_dir).dataset("train").names) and motions.names
+    assert not dm._datasets, "the names' datasets let go"
+    in_use = dm.dataset("val")
+    gone = weakref.ref(dm.dataset("train"))
+    assert read_eval_split(dm, "val").names == list(in_use.names)
+    gc.collect()
+    assert dm.dataset("val") is in_use and gone() is not None, "what the caller set up is kept"
+
+
 # ---------------------------------------------------------------------- resuming
 
 

@@ -556,7 +556,7 @@ def test_several_bad_files_are_separate_clauses(tmp_path):
 def test_num_workers_auto_is_what_the_machine_has_and_an_integer_wins(compose):
     from hydra.utils import instantiate
 
-    from datamodules.datamodule import available_cpus, default_num_workers
+    from datamodules.samplers import available_cpus, default_num_workers
 
     expected = max(0, min(4, len(os.sched_getaffinity(0)) - 1))
     assert available_cpus() == len(os.sched_getaffinity(0)) and default_num_workers() == expected

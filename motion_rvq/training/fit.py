@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import gc
 import json
+import logging
 import signal
 import sys
 import threading
+import warnings
 from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
@@ -20,6 +23,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from datamodules.datamodule import MotionDataWarning
 from motion_rvq.atomic import save_json_atomic
 from motion_rvq.config.checks import validate_config
 from motion_rvq.config.schema import ConfigError, EvaluatorConfig, build
@@ -326,14 +330,30 @@ def final_split_figures(cfg: DictConfig, run_dir: Path) -> dict[str, float]:
     }
     last = last_checkpoint(run_dir)
     if cfg.get("eval_train_split") and last.is_file():
+        gc.collect()  # the training's trainer, module and data: let go in reference cycles
         tokenizer = load_tokenizer(last, map_location=resolve_device("auto"))
         dm = make_datamodule(cfg)
-        motions = read_eval_split(dm, "train").motions
+        with already_said():  # the splits' counts and skipped files: logged as the training read them
+            motions = read_eval_split(dm, "train").motions
         starts, crops = first_crops(np.asarray([len(m) for m in motions]), int(dm.max_length))
         order = np.arange(len(motions))
         result = run_protocol(tokenizer, motions, starts, crops, order, batch_size=32, details=False)
         figures[TRAIN_SPLIT_KEY] = result["mpjpe_mm"]
     return figures
+
+
+@contextlib.contextmanager
+def already_said() -> Iterator[None]:
+    """The data's info lines and MotionDataWarnings held back: a second read of the same splits."""
+    data_log = logging.getLogger("datamodules")
+    level = data_log.level
+    data_log.setLevel(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", MotionDataWarning)
+            yield
+    finally:
+        data_log.setLevel(level)
 
 
 class SignalStop(Exception):
