@@ -124,6 +124,17 @@ def test_the_progress_bar_ends_on_the_final_figure_and_lightning_stop_line_is_go
     assert "`Trainer.fit` stopped" not in output
 
 
+def test_train_log_ends_as_the_command_did_and_says_each_split_once(smoke_run):
+    """train.log (what a sweep job or a batch job leaves) ended mid-run, without the closing
+    lines; the final train-split figure's second read of the splits logged their counts again."""
+    ran, run_dir = smoke_run
+    log = (run_dir / "train.log").read_text()
+    closing = ran.stdout[ran.stdout.index("motion-rvq-train finished in") :].rstrip()
+    assert log.rstrip().endswith(closing), log[-1500:]
+    for split in ("train", "val"):
+        assert len(re.findall(rf"{split} split: \d+ of \d+ listed motions kept", log)) == 1, log
+
+
 def test_hparams_lead_with_the_overrides_then_model_loss_optim_without_bookkeeping(smoke_run):
     _, run_dir = smoke_run
     tb = read_tensorboard(run_dir / "tensorboard")

@@ -1,7 +1,9 @@
-"""What the commands share: the config directory, required keys, one-line failures."""
+"""What the commands share: the config directory, required keys, one-line failures, and what a
+command prints also written into its Hydra log file."""
 
 from __future__ import annotations
 
+import logging
 import sys
 import traceback
 from pathlib import Path
@@ -37,7 +39,19 @@ def report_failure(command: str, error: BaseException, run_dir: Path, traceback_
     except OSError:
         pass
     message = " ".join(str(error).split())
-    print(f"{command} failed: {type(error).__name__}: {message}{where}", file=sys.stderr)
+    said(f"{command} failed: {type(error).__name__}: {message}{where}", sys.stderr, logging.ERROR)
+
+
+def said(text: str, stream=None, level: int = logging.INFO) -> None:
+    """Print `text` (to stdout, or `stream`), and write it into the log files of the job Hydra
+    runs (its train.log, eval.log), not a second time to the console: a log then ends as the
+    command did (finished and where its results are, stopped, or failed)."""
+    print(text, file=stream or sys.stdout)
+    logger = logging.getLogger("motion_rvq")
+    record = logger.makeRecord(logger.name, level, __file__, 0, text, None, None)
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.FileHandler) and level >= handler.level:
+            handler.handle(record)
 
 
 def fail(command: str, error: Exception, run_dir: Path) -> NoReturn:

@@ -13,6 +13,7 @@ Writes `eval.json` (atomically) in the run dir and prints one summary line.
 
 from __future__ import annotations
 
+import logging
 import sys
 import warnings
 from collections.abc import Sequence
@@ -24,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from datamodules.datamodule import MotionDataWarning
 from motion_rvq.atomic import save_json_atomic
-from motion_rvq.cli.common import CONFIG_DIR, fail, require
+from motion_rvq.cli.common import CONFIG_DIR, fail, require, said
 from motion_rvq.config.checks import checked_hydra_main
 from motion_rvq.config.resolvers import RUN_CONFIG
 from motion_rvq.config.schema import EvaluatorConfig, build
@@ -95,6 +96,7 @@ def run_eval(
         data_source=data.source,
         data_dir=str(dm.data_dir),
         ckpt_path=str(Path(ckpt_path).resolve()),
+        step=tokenizer.step,
         normalization="checkpoint",
         skipped_files=[line.strip() for message in skipped for line in message.splitlines()[1:]],
         **extra,
@@ -123,13 +125,13 @@ def _evaluator_inputs(
     evaluator = load_evaluator(files, tokenizer.device, bool(settings.trust_checkpoint))
     warning = meta_std_warning(evaluator.std, tokenizer.std)
     if warning:
-        print(f"motion-rvq-eval: warning: {warning}", file=sys.stderr)
+        said(f"motion-rvq-eval: warning: {warning}", sys.stderr, logging.WARNING)
     entries = eval_set(split.names, split.motions, int(dm.min_length), Path(dm.data_dir) / TEXTS_DIR)
     if entries.skipped:
-        print(
+        said(
             f"motion-rvq-eval: left out {len(entries.skipped)} motion(s) with NaN or Inf: "
             + ", ".join(entries.skipped[:10]) + (" ..." if len(entries.skipped) > 10 else ""),
-            file=sys.stderr,
+            sys.stderr, logging.WARNING,
         )  # fmt: skip
     extra = {
         "evaluator": {"checkpoint": str(files.checkpoint), "mean": str(files.mean), "std": str(files.std)},
@@ -184,7 +186,7 @@ def main(cfg: DictConfig) -> float | None:
                     restore_hydra_record(run_dir)
     except Exception as e:
         fail("motion-rvq-eval", e, run_dir)
-    print(_summary(result, run_dir))
+    said(_summary(result, run_dir))
     return result["mpjpe_mm"]
 
 

@@ -39,7 +39,7 @@ from datamodules.dataset import motion_path, read_split
 from datamodules.names import inside
 from datamodules.npy import BadMotionFile, MotionDataError, read_motion
 from motion_rvq.atomic import save_json_atomic, save_npy_atomic
-from motion_rvq.cli.common import CONFIG_DIR, fail, require
+from motion_rvq.cli.common import CONFIG_DIR, fail, require, said
 from motion_rvq.config.checks import checked_hydra_main
 from motion_rvq.inference import load_tokenizer, resolve_device
 from motion_rvq.protocol import SPLITS, EvalConfigError
@@ -174,6 +174,7 @@ def run_tokenize(
         "data_source": data.source,
         "data_dir": str(dm.data_dir),
         "ckpt_path": str(Path(ckpt_path).resolve()),
+        "step": tokenizer.step,
         "config": tokenizer.config,
         "num_quantizers": tokenizer.num_quantizers,
         "num_embeddings": tokenizer.num_embeddings,
@@ -197,7 +198,7 @@ def main(cfg: DictConfig) -> None:
     except Exception as e:
         fail("motion-rvq-tokenize", e, run_dir)
     data = describe_data(index["data"], index["data_dir"], index["data_source"], index["split"])
-    print(
+    said(
         f"motion-rvq-tokenize: {len(index['names'])} motions of {data} -> "
         f"{Path(str(cfg.out_dir)) / INDEX_FILE}, {index['num_quantizers']} x {index['num_embeddings']} codes"
     )

@@ -8,6 +8,7 @@ one job per run directory, `motion_rvq.runs.lock`'s.
 
 from __future__ import annotations
 
+import logging
 import os
 import shlex
 import sys
@@ -20,7 +21,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from motion_rvq.cli.common import CONFIG_DIR, report_failure
+from motion_rvq.cli.common import CONFIG_DIR, report_failure, said
 from motion_rvq.config.checks import checked_hydra_main, validate_config
 from motion_rvq.config.resolvers import RUN_CONFIG
 from motion_rvq.config.schema import ConfigError
@@ -126,11 +127,11 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             if in_sweep:
                 state = sweep_job_state(cfg, run_dir)
                 if state == "completed":
-                    print(f"motion-rvq-train: {run_dir} is already completed; skipped")
+                    said(f"motion-rvq-train: {run_dir} is already completed; skipped")
                     return monitored_value(cfg, read_job(run_dir, run_dir.name).metrics)
                 if state == "unfinished":
                     cfg.resume = str(run_dir)
-                    print(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
+                    said(f"motion-rvq-train: resuming the unfinished job in {run_dir}")
             elif (held := run_held_by(run_dir)) and not cfg.get("ckpt_path") and launched_as_rank_zero():
                 restore_hydra_record(run_dir)
                 where = "already holds a run" if held == run_dir else f"lies inside the run {held}"
@@ -152,7 +153,7 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             restore_hydra_record(run_dir)  # refused: Hydra's rewrite of the run's .hydra/ undone
         full = record_failure(run_dir / METRICS_FILE, e, run_dir, write=write)
         if full is not None:
-            print(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", file=sys.stderr)
+            said(f"motion-rvq-train failed: {no_space_advice(full, run_dir)}", sys.stderr, logging.ERROR)
         else:
             traceback_log = writer and not isinstance(e, (ConfigError, CheckpointError))  # refusals: one line
             report_failure("motion-rvq-train", e, run_dir, traceback_log=traceback_log)
@@ -167,14 +168,13 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
             else f"continue with: motion-rvq-train resume={run_dir}"
         )
         written = "checkpoint written" if result.get("checkpoint_written") else "its last checkpoint kept"
-        print(f"motion-rvq-train stopped by {name} at step {result['step']}; {written}; {again}",
-              file=sys.stderr)  # fmt: skip
+        said(f"motion-rvq-train stopped by {name} at step {result['step']}; {written}; {again}", sys.stderr)
         stop_the_sweep_on(name, in_sweep)
         return None
     if launched_as_rank_zero():
-        print(_summary(result, run_dir, time.perf_counter() - start, str(cfg.logger.name)))
+        said(_summary(result, run_dir, time.perf_counter() - start, str(cfg.logger.name)))
     if result.get("signal"):  # in the final figures: the run is complete, the figures cut short
-        print(f"motion-rvq-train: {result['note']}", file=sys.stderr)
+        said(f"motion-rvq-train: {result['note']}", sys.stderr, logging.WARNING)
         stop_the_sweep_on(result["signal"], in_sweep)
     return monitored_value(cfg, result)
 
