@@ -50,6 +50,7 @@ class Tokenizer:
     std: Tensor
     config: dict
     ckpt_path: str
+    step: int | None = None  # the training step the checkpoint was saved at
 
     # ------------------------------------------------------------------ properties
     @property
@@ -229,7 +230,9 @@ def load_tokenizer(ckpt_path: str | os.PathLike, map_location: Any = "cpu") -> T
         )
     device = mean.device
     model = model.to(device).eval()
-    return Tokenizer(model=model, mean=mean, std=std, config=hp, ckpt_path=path)
+    step = checkpoint.get("global_step")
+    step = int(step) if isinstance(step, int) else None
+    return Tokenizer(model=model, mean=mean, std=std, config=hp, ckpt_path=path, step=step)
 
 
 # --------------------------------------------------------------------------- the way back

@@ -40,6 +40,8 @@ def test_eval_json_has_the_contract_keys_and_sane_values(trained):
     # crop=first: repeats only reshuffle batches, so the interval is 0 up to rounding
     assert len(result["mpjpe_mm_repeats"]) == 3 and result["mpjpe_mm_ci95"] < 1e-6
     assert str(trained["ckpt"]) == result["ckpt_path"]
+    ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
+    assert result["step"] == ckpt["global_step"] > 0, "which training step was evaluated"
 
 
 def test_eval_json_has_pa_mpjpe_and_the_acceleration_error_beside_mpjpe(trained):
@@ -117,6 +119,7 @@ def test_index_json_is_complete(trained):
     index = json.loads((trained["tokens"] / "index.json").read_text())
     ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
     assert index["ckpt_path"] == str(trained["ckpt"]) and index["config"] == ckpt["hyper_parameters"]
+    assert index["step"] == ckpt["global_step"] > 0
     assert (index["num_quantizers"], index["num_embeddings"], index["downsampling_ratio"]) == (6, 32, 4)
     assert index["fps"] == 20.0 and index["split"] == "test" and set(index["splits"]) == {"test"}
     assert len(index["names"]) == len(index["lengths"]) == len(index["token_lengths"]) > 0
