@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from motion_rvq.checks import check_float
 from motion_rvq.features.layout import ROOT
 from motion_rvq.model.masking import as_channel_mask, check_mask
 
@@ -59,6 +62,21 @@ def compute_rvq_loss(
             f"recon {tuple(recon.shape)} and motion {tuple(motion.shape)} must both be (B, D, N)"
         )
     mask = check_mask(mask, motion.shape[0], motion.shape[2])
+    for name, weight in (
+        ("global_weight", global_weight),
+        ("vel_weight", vel_weight),
+        ("commit_weight", commit_weight),
+    ):
+        check_float(name, weight, 0.0, math.inf)
+    if isinstance(commit, bool) or not (
+        isinstance(commit, (int, float)) or (isinstance(commit, Tensor) and commit.numel() == 1)
+    ):
+        what = (
+            f"a tensor of shape {tuple(commit.shape)}"
+            if isinstance(commit, Tensor)
+            else type(commit).__name__
+        )
+        raise ValueError(f"commit must be the quantizer's commitment loss, a scalar; got {what}")
     rec = masked_smooth_l1(recon, motion, mask)
     glob = masked_smooth_l1(recon[:, root], motion[:, root], mask)
     pair_mask = None if mask is None else mask[:, 1:] & mask[:, :-1]

@@ -4,6 +4,7 @@ import copy
 import itertools
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 import torch
 
@@ -296,6 +297,32 @@ def test_quantizer_runs_in_float32_under_autocast():
         (lambda m: m.encode_to_tokens(torch.randn(1, 12, 16), num_layers=-1), ["num_layers=-1"]),
         (lambda m: m.encode_to_tokens(torch.randn(1, 12, 16), num_layers=7), ["num_layers=7", "at most"]),
         (lambda m: m.quantizer(torch.randn(2, 15, 4)), ["z", "(2, 15, 4)", "latent_dim=16"]),
+        (lambda m: m.quantizer(np.zeros((2, 16, 4))), ["z", "torch.Tensor", "ndarray"]),
+        (lambda m: m(np.zeros((2, 12, 16), dtype=np.float32)), ["motion", "torch.Tensor", "ndarray"]),
+        (
+            lambda m: m.reconstruct(torch.randn(2, 12, 16), num_active=0),
+            ["num_active=0", "1..num_quantizers=6"],
+        ),
+        (
+            lambda m: m.reconstruct(torch.randn(2, 12, 16), num_active=7),
+            ["num_active=7", "1..num_quantizers=6"],
+        ),
+        (lambda m: m.reconstruct(torch.randn(2, 12, 16), num_active=-1), ["num_active=-1"]),
+        (lambda m: m.reconstruct(torch.randn(2, 12, 16), num_active=True), ["num_active=True"]),
+        (lambda m: m.train()(torch.randn(1, 12, 4)), ["(1, 12, 4)", "one latent step", "at least two"]),
+        (lambda m: m.train()(torch.randn(1, 12, 3)), ["(1, 12, 3)", "one latent step"]),
+        (
+            lambda m: compute_rvq_loss(*[torch.zeros(1, 12, 4)] * 2, torch.zeros(()), global_weight=-1),
+            ["global_weight=-1"],
+        ),
+        (
+            lambda m: compute_rvq_loss(*[torch.zeros(1, 12, 4)] * 2, torch.zeros(()), vel_weight="2"),
+            ["vel_weight='2'"],
+        ),
+        (
+            lambda m: compute_rvq_loss(*[torch.zeros(1, 12, 4)] * 2, torch.ones(3)),
+            ["commit", "scalar", "(3,)"],
+        ),
     ],
 )
 def test_bad_input_raises_a_value_error_naming_the_problem(make, words):
@@ -304,6 +331,39 @@ def test_bad_input_raises_a_value_error_naming_the_problem(make, words):
         make(model)
     for word in words:
         assert word in str(info.value), (word, str(info.value))
+
+
+def test_an_integer_mask_zeroes_padding_as_the_bool_mask_does():
+    """An integer mask was turned into bool for the networks but multiplied into the output as it
+    was: a mask of 2s doubled the reconstruction, one of -1s flipped its sign."""
+    model = small_model().eval()
+    x = torch.randn(2, 12, 12)
+    mask = torch.ones(2, 12, dtype=torch.bool)
+    mask[1, 6:] = False
+    expected = model(x, mask)[0]
+    for other in (mask.to(torch.uint8) * 2, -mask.long(), mask.int() * 255):
+        torch.testing.assert_close(model(x, other)[0], expected, rtol=0, atol=0)
+
+
+def test_a_double_model_trains_and_decodes_in_float64_and_other_inputs_are_cast():
+    """model.double() failed in the quantizer (float32 residuals against float64 codebooks); a
+    float64 motion into a float32 model failed in the first convolution."""
+    torch.manual_seed(0)
+    double = small_model().double()
+    x = torch.randn(2, 12, 16, dtype=torch.float64)
+    recon, _, commit = double(x)
+    (recon.square().mean() + commit).backward()
+    assert (
+        recon.dtype == commit.dtype == torch.float64
+        and double.quantizer.layers[0].codebook.dtype == torch.float64
+    )
+    double.eval()
+    assert double.decode_from_tokens(double.encode_to_tokens(x)).dtype == torch.float64
+    model = small_model().eval()
+    for dtype in (torch.float64, torch.float16, torch.bfloat16):
+        out = model(x.to(dtype))[0]
+        assert out.dtype == torch.float32
+        torch.testing.assert_close(out, model(x.to(dtype).float())[0], rtol=0, atol=0)
 
 
 def test_tokens_of_any_integer_dtype_decode_alike():

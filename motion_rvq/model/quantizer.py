@@ -179,8 +179,18 @@ class Workspace:
         return buf[:numel].view(shape)
 
 
+def compute_dtype(layer: nn.Module) -> torch.dtype:
+    """float32, whatever the autocast state; float64 for a model made double (`model.double()`)."""
+    return torch.float64 if layer.codebook.dtype == torch.float64 else torch.float32
+
+
 def check_latent(z: Tensor, mask: Tensor | None, dim: int) -> Tensor | None:
     """Validate latents z (B, dim, n) and their mask (B, n); return the mask as bool (or None)."""
+    if not isinstance(z, Tensor) or not z.is_floating_point():
+        what = f"a {z.dtype} tensor" if isinstance(z, Tensor) else type(z).__name__
+        raise ValueError(
+            f"z must be a floating-point torch.Tensor (batch, latent_dim={dim}, steps), got {what}"
+        )
     if z.dim() != 3 or z.shape[1] != dim:
         raise ValueError(f"z has shape {tuple(z.shape)}: expected (batch, latent_dim={dim}, steps)")
     return check_mask(mask, z.shape[0], z.shape[2])
@@ -502,7 +512,7 @@ def initialize_layers(z: Tensor, mask: Tensor | None, layers) -> None:
     """The codebooks' one-time initialisation from a first training batch z (B, d, n): each
     layer not yet initialised draws its codes from the real steps' residuals after the layers
     before it. A host decision (the steps are compacted), taken once."""
-    r = z.detach().float().transpose(1, 2)
+    r = z.detach().to(compute_dtype(layers[0])).transpose(1, 2)
     r = r[mask] if mask is not None else r.reshape(-1, z.shape[1])
     for layer in layers:
         if not layer.ready and (r.shape[0] > 0 or distributed.world_size() > 1):
@@ -529,7 +539,7 @@ def residual_quantize(
     stats = stats if stats is not None else QuantizerStats([], [])
     workspace = workspace or Workspace()
     with torch.autocast(device_type=z.device.type, enabled=False):
-        zf = z.float()
+        zf = z.to(compute_dtype(layers[0]))
         b, d, n = zf.shape
         m = b * n
         x = workspace.get("input", (m, d), zf)
@@ -661,6 +671,14 @@ class ResidualVectorQuantizer(nn.Module):
             initialize_layers(z, mask, list(self.layers))
         if num_active is None:
             num_active = self.draw_num_active()
+        elif (
+            isinstance(num_active, bool)
+            or not isinstance(num_active, int)
+            or not 1 <= num_active <= len(self.layers)
+        ):
+            raise ValueError(
+                f"num_active={num_active!r}: expected an integer in 1..num_quantizers={len(self.layers)}"
+            )
         active = list(self.layers[:num_active])
         return residual_quantize(z, mask, active, update=self.training, stats=stats, workspace=self.workspace)
 

@@ -74,7 +74,14 @@ class RVQVAE(nn.Module):
         `num_active` (training): the quantizer's dropout depth, drawn beforehand on the host
         (`quantizer.draw_num_active()`); by default the call draws it.
         """
-        n_frames = motion.shape[-1] if motion.dim() == 3 else 0
+        self._check_motion(motion)
+        b, _, n_frames = motion.shape
+        mask = check_mask(mask, b, n_frames)  # bool: an integer mask zeroes, never scales, the output
+        if self.training and b * -(-n_frames // self.downsampling_ratio) < 2:
+            raise ValueError(
+                f"motion has shape {tuple(motion.shape)}: one latent step in all (downsampling_ratio="
+                f"{self.downsampling_ratio}); training needs at least two, for BatchNorm's statistics"
+            )
         z, latent_mask = self._encode(motion, mask)
         q, tokens, commit, stats = self.quantizer.quantize(z, latent_mask, num_active=num_active)
         recon = self.decoder(q, latent_mask)[..., :n_frames]
@@ -118,7 +125,12 @@ class RVQVAE(nn.Module):
             motion = F.pad(motion, (0, pad))
             mask = F.pad(mask, (0, pad), value=False)
         motion = self._zero_padding(motion, mask)
-        return self.encoder(motion, mask)
+        weight = self._weight_dtype()
+        return self.encoder(motion if motion.dtype == weight else motion.to(weight), mask)
+
+    def _weight_dtype(self) -> torch.dtype:
+        """The dtype of the encoder's weights: a motion of another floating dtype is cast to it."""
+        return next(self.encoder.parameters()).dtype
 
     def _check_motion(self, motion: Tensor) -> None:
         d = self.input_dim
