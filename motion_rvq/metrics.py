@@ -53,6 +53,25 @@ def denormalize(features: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     return features * std + mean
 
 
+def normalisation_statistics(mean: object, std: object, dim: int, source: str) -> tuple[Tensor, Tensor]:
+    """(mean, std) as (dim,) float32 copies, checked: x = normalised * std + mean; `source` names
+    them in errors."""
+    stats = []
+    for name, value in (("mean", mean), ("std", std)):
+        if value is None:
+            raise ValueError(f"{source}: no {name}: expected both mean and std (the data's)")
+        t = torch.as_tensor(value).detach().float().cpu().clone()
+        if (
+            tuple(t.shape) != (dim,)
+            or not bool(torch.isfinite(t).all())
+            or (name == "std" and not bool((t > 0).all()))
+        ):
+            rule = "finite and > 0" if name == "std" else "finite"
+            raise ValueError(f"{source}: {name} has shape {tuple(t.shape)}: expected ({dim},) values, {rule}")
+        stats.append(t)
+    return stats[0], stats[1]
+
+
 def features_to_joints(features: Tensor, mean: Tensor, std: Tensor) -> Tensor:
     """Normalised (B, N, D) features -> global joints (B, N, J, 3) float32, in the data's unit."""
     return recover_joints(denormalize(features.float(), mean, std))

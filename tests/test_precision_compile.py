@@ -155,3 +155,37 @@ def test_compile_false_compiles_nothing():
     module.configure_model()
     assert module.compile_backend is None
     assert module._compiled_step is None
+
+
+# --------------------------------------------------------------------------- the data's statistics
+def test_a_module_given_no_statistics_takes_the_datamodules_and_a_checkpoint_keeps_them(data_dir, tmp_path):
+    """Without mean/std the module trained with mean 0 / std 1: val/mpjpe_mm was read from the
+    wrong joints and the checkpoint's tokenizer normalised with them, silently."""
+    dm = datamodule(data_dir)
+    torch.manual_seed(1)
+    given_trainer, _, _ = fit(data_dir, 2, module=RVQVAEModule(model=TINY_MODEL, mean=dm.mean, std=dm.std))
+    torch.manual_seed(1)
+    trainer, module, _ = fit(data_dir, 2, module=RVQVAEModule(model=TINY_MODEL))
+    torch.testing.assert_close(module.mean, dm.mean, rtol=0, atol=0)
+    torch.testing.assert_close(module.std, dm.std, rtol=0, atol=0)
+    assert trainer.callback_metrics["val/mpjpe_mm"] == given_trainer.callback_metrics["val/mpjpe_mm"]
+    path = tmp_path / "taken.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = RVQVAEModule.load_from_checkpoint(path, weights_only=True)
+    torch.testing.assert_close(loaded.mean, dm.mean, rtol=0, atol=0)
+    assert loaded._has_statistics, "a checkpoint's statistics are never replaced by a datamodule's"
+
+
+@pytest.mark.parametrize(
+    ("stats", "words"),
+    [
+        (dict(mean=torch.zeros(251), std=torch.ones(251)), ["mean has shape (251,)", "(263,)"]),
+        (dict(mean=torch.zeros(263), std=torch.zeros(263)), ["std", "> 0"]),
+        (dict(mean=torch.full((263,), float("nan")), std=torch.ones(263)), ["mean", "finite"]),
+        (dict(mean=torch.zeros(263)), ["no std", "both"]),
+    ],
+)
+def test_bad_statistics_are_refused_when_the_module_is_made(stats, words):
+    with pytest.raises(ValueError) as info:
+        RVQVAEModule(model=TINY_MODEL, feature_dim=263, **stats)
+    assert all(w in str(info.value) for w in words), str(info.value)

@@ -7,6 +7,7 @@ lives here and in the other modules of motion_rvq.training.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict
 from typing import Any
 
@@ -23,6 +24,7 @@ from motion_rvq.metrics import (
     MPJPE,
     frames_mask,
     joint_errors,
+    normalisation_statistics,
     protocol_lengths,
     update_by_depth,
     update_joint_errors,
@@ -157,10 +159,11 @@ class RVQVAEModule(L.LightningModule):
         dim = feature_dim or self.model.input_dim
         self.loss_weights = asdict(build(LossConfig, loss or {}))
         self.optim_cfg = asdict(build(OptimConfig, optim or {}))
-        self.register_buffer(
-            "mean", torch.zeros(dim) if mean is None else torch.as_tensor(mean).float().clone()
-        )
-        self.register_buffer("std", torch.ones(dim) if std is None else torch.as_tensor(std).float().clone())
+        self._has_statistics = mean is not None or std is not None  # else the datamodule's, at setup
+        given = (mean, std) if self._has_statistics else (torch.zeros(dim), torch.ones(dim))
+        stats = normalisation_statistics(*given, dim, f"RVQVAEModule (feature_dim={dim})")
+        for name, value in zip(("mean", "std"), stats, strict=True):
+            self.register_buffer(name, value)
         self._val: dict[str, Tensor] = {}
         self.val_histograms: dict[str, Tensor] = {}
         # (motion, recon, lengths, names) of the first val motions: tensors, but the names
@@ -350,6 +353,20 @@ class RVQVAEModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.validations = int(checkpoint.get("fid_validations", 0))
+        self._has_statistics = True  # the checkpoint's mean/std
+
+    def setup(self, stage: str) -> None:
+        """Given no mean/std, the trainer's datamodule's (MotionDataModule has them once set up):
+        the validation's joints and the checkpoint's tokenizer denormalise with them."""
+        dm, dim = getattr(self._trainer, "datamodule", None), self.mean.numel()
+        if not self._has_statistics and getattr(dm, "mean", None) is not None:
+            where = f"{type(dm).__name__} (RVQVAEModule's feature_dim={dim})"
+            mean, std = normalisation_statistics(dm.mean, dm.std, dim, where)
+            self.mean.copy_(mean), self.std.copy_(std)
+            self._has_statistics = True
+        elif not self._has_statistics:
+            warnings.warn("RVQVAEModule has no mean/std, nor the trainer's datamodule: the features are "
+                          "taken as normalised already (mean 0, std 1)", stacklevel=2)  # fmt: skip
 
     def _accumulate(self, key: str, value: Tensor) -> None:
         self._val[key] = self._val[key] + value.detach().double()
