@@ -56,6 +56,7 @@ from datamodules.samplers import (
     LengthBucketBatchSampler,
     ResumableDataLoader,
     UnpaddedDistributedSampler,
+    checked_loader_state,
     default_num_workers,
 )
 from motion_rvq.checks import check_int
@@ -336,7 +337,7 @@ class MotionDataModule(LightningDataModule):
         loader_state = state_dict.get("train_loader")
         if loader_state is None:
             return
-        self._resume_state = {"epoch": int(loader_state["epoch"]), "batches": int(loader_state["batches"])}
+        self._resume_state = checked_loader_state(loader_state)
         if self._train_loader is not None:
             self._train_loader.load_state_dict(self._resume_state)
 

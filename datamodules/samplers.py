@@ -162,16 +162,8 @@ class LengthBucketBatchSampler(BatchSampler):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Resume `state["epoch"]` after its first `state["batches"]` batches (sets the epoch too)."""
-        try:
-            epoch, batches = int(state["epoch"]), int(state["batches"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(
-                f"sampler state {state!r}: expected a dict with integer 'epoch' and 'batches'"
-            ) from e
-        if epoch < 0 or batches < 0:
-            raise ValueError(f"sampler state {state!r}: 'epoch' and 'batches' must be >= 0")
-        self.set_epoch(epoch)
-        self._pending = {"epoch": epoch, "batches": batches}
+        self._pending = checked_loader_state(state)
+        self.set_epoch(self._pending["epoch"])
 
 
 class UnpaddedDistributedSampler(DistributedSampler):
@@ -221,6 +213,19 @@ class ResumableDataLoader(DataLoader):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.batch_sampler.load_state_dict(state)
         self._consumed = None
+
+
+def checked_loader_state(state: Any) -> dict[str, int]:
+    """{"epoch", "batches"} as integers >= 0, or a ValueError quoting `state`."""
+    try:
+        epoch, batches = int(state["epoch"]), int(state["batches"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(
+            f"sampler state {state!r}: expected a dict with integer 'epoch' and 'batches'"
+        ) from e
+    if epoch < 0 or batches < 0:
+        raise ValueError(f"sampler state {state!r}: 'epoch' and 'batches' must be >= 0")
+    return {"epoch": epoch, "batches": batches}
 
 
 def available_cpus() -> int:

@@ -656,3 +656,9 @@ def test_window_training_drops_the_partial_batch_and_whole_motions_keep_every_on
         sizes[mode] = [len(b["name"]) for b in dm.train_dataloader()]
     assert sizes["window"] == [4, 4]
     assert sorted(sizes["motion"]) == [2, 4, 4]
+
+
+@pytest.mark.parametrize("state", [{"epoch": 0}, {"epoch": "a", "batches": 1}, {"epoch": -1, "batches": 0}])
+def test_a_bad_loader_state_is_refused_by_the_datamodule_as_by_the_sampler(data_dir, state):
+    with pytest.raises(ValueError, match="sampler state"):
+        make_dm(data_dir).load_state_dict({"train_loader": state})
