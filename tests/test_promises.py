@@ -406,7 +406,7 @@ def test_a_checkpoint_that_needs_pickle_is_refused_everywhere_and_never_unpickle
     shutil.copy(bad, run / "checkpoints" / "last.ckpt")
     refused = dict(zip(("ckpt_path", "resume", "eval"), commands.together(
         ("motion-rvq-train", *tiny_training, f"ckpt_path={bad}"),
-        ("motion-rvq-train", f"resume={run}"),
+        ("motion-rvq-train", f"resume={run}", "trainer.max_steps=1000"),  # more steps: last.ckpt is read
         ("motion-rvq-eval", f"ckpt_path={bad}", "data=synthetic"),
         check=False,
     ), strict=True))  # fmt: skip

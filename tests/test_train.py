@@ -196,6 +196,30 @@ def test_resume_continues_in_the_run_dir_with_its_saved_config(smoke_run, comman
     assert len(glob.glob(str(run / "tensorboard" / "events.*"))) > events_before
 
 
+def test_a_completed_run_resumed_with_nothing_to_train_is_left_as_it_is(smoke_run, commands, tmp_path):
+    """resume= of a completed run at or past its trainer.max_steps validated again, cut the last
+    validation out of its TensorBoard events and wrote new ones, and said "finished"."""
+    run = copy_run(smoke_run[1], tmp_path / "run")  # completed at step 7
+    files = {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != "train.log"}
+    for more in ([], ["trainer.max_steps=5"]):
+        proc = commands("motion-rvq-train", f"resume={run}", *more)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert f"{run} is already completed at step 7" in proc.stdout and "nothing to train" in proc.stdout
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file() and p.name != "train.log"} == files
+
+
+def test_a_new_run_from_a_checkpoint_with_nothing_left_to_train_is_refused(smoke_run, commands, tmp_path):
+    """It printed "finished" and a checkpoints/ that was never written; resume= of it then
+    trained from step 0."""
+    last = smoke_run[1] / "checkpoints" / "last.ckpt"  # step 7
+    proc = commands("motion-rvq-train", *SMOKE_RUN[:-1], f"ckpt_path={last}", check=False)
+    assert proc.returncode == 1
+    assert (
+        f"ckpt_path={last}: the checkpoint is at step 7, trainer.max_steps=7 leaves nothing to train"
+        in proc.stderr
+    )
+
+
 def test_a_copied_run_dir_resumes_with_its_best_checkpoint_record(smoke_run, commands, tmp_path):
     """ModelCheckpoint drops its record where the directory moved: the resumed copy would keep the
     old best beside a new one, and compare the next validations with nothing."""

@@ -31,6 +31,7 @@ from motion_rvq.runs.resume import (
     RunDirConflict,
     check_resume_dir,
     job_run_dir,
+    nothing_to_train,
     restore_hydra_record,
     resume_config,
     save_run_config,
@@ -98,7 +99,9 @@ def main(cfg: DictConfig) -> float | None:
         except ConfigError as e:
             report_failure("motion-rvq-train", e, Path(hydra_cfg.runtime.output_dir), traceback_log=False)
             sys.exit(1)
-    run_dir = job_run_dir(cfg, hydra_cfg.runtime.output_dir)
+    run_dir = Path(
+        os.path.abspath(job_run_dir(cfg, hydra_cfg.runtime.output_dir))
+    )  # printed: absolute, as a new run's
     with one_job_in(run_dir):
         return train(cfg, run_dir, list(hydra_cfg.overrides.task), hydra_cfg.mode == RunMode.MULTIRUN)
 
@@ -122,6 +125,11 @@ def train(cfg: DictConfig, run_dir: Path, overrides: list[str], in_sweep: bool) 
     try:
         if cfg.get("resume"):
             cfg = resume_config(cfg, run_dir, overrides)
+            if (done := nothing_to_train(cfg, run_dir)) is not None:
+                restore_hydra_record(run_dir)  # nothing of the run is touched
+                said(f"motion-rvq-train: {run_dir} is already completed at step {done} (trainer.max_steps="
+                     f"{cfg.trainer.max_steps}); nothing to train: a larger trainer.max_steps continues it")  # fmt: skip
+                return monitored_value(cfg, read_job(run_dir, run_dir.name).metrics)
         else:
             absolute_data_dir(cfg)
             if in_sweep:

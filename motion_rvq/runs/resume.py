@@ -177,6 +177,17 @@ def sweep_job_state(cfg: DictConfig, job_dir: Path) -> str:
     return "unfinished" if resumable else "new"
 
 
+def nothing_to_train(cfg: DictConfig, run_dir: Path) -> int | None:
+    """The step of a completed run that `cfg` (its resume) asks nothing more of: trainer.max_steps
+    at or below it, no checkpoint given to start from, and its final figures written (a run stopped
+    in them has a "note" and resumes to compute them); else None."""
+    job = read_job(run_dir, run_dir.name)
+    done = as_number(job.metrics.get("step"))
+    if job.status != "completed" or done is None or cfg.get("ckpt_path") or "note" in job.metrics:
+        return None
+    return int(done) if 0 < int(cfg.trainer.max_steps) <= int(done) else None
+
+
 def save_run_config(cfg: DictConfig, run_dir: Path) -> None:
     """The run's resolved config, written once (a resumed run keeps the original), and a copy of
     Hydra's record of it (HYDRA_RECORD) where Hydra wrote one into the run directory."""

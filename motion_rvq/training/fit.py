@@ -173,6 +173,11 @@ def run_training(cfg: DictConfig, run_dir: str | Path) -> dict[str, Any]:
             check_compatible(ckpt_path, checkpoint, module)
             resumed_step = checkpoint_step(checkpoint)
             del checkpoint
+            if 0 < int(cfg.trainer.max_steps) <= resumed_step:  # else "finished", and no checkpoint written
+                raise ConfigError(
+                    f"ckpt_path={ckpt_path}: the checkpoint is at step {resumed_step}, trainer.max_steps="
+                    f"{cfg.trainer.max_steps} leaves nothing to train: give trainer.max_steps above {resumed_step}"
+                )
         elif cfg.get("resume"):
             ckpt_path, resumed_step = resume_checkpoint(
                 run_dir, module, bool(cfg.get("resume_fallback")), rank_zero
