@@ -7,6 +7,7 @@ the faster tests check each recovery path on its own.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 import subprocess
@@ -87,6 +88,8 @@ def test_each_model_key_out_of_range_is_named_with_its_value(composed, override,
         ("trainer.max_steps=abc", "trainer.max_steps='abc': expected an integer >= -1"),
         ("trainer.max_steps=0", "trainer.max_steps=0: expected a step count >= 1"),
         ("trainer.precision=fp8", "trainer.precision='fp8'"),
+        ("trainer.precision=bf16-true", "trainer.precision='bf16-true': expected 32-true, bf16-mixed"),
+        ("trainer.precision=16-true", "not half weights"),
         ("data.batch_size=0", "data.batch_size=0: expected an integer >= 1"),
         ("data.mode=clips", "data.mode='clips'"),
         ("data.mmap=no", "data.mmap='no': expected true or false"),
@@ -105,6 +108,14 @@ def test_other_bad_values_and_added_unknown_keys_are_named(composed, override, n
     with pytest.raises(ConfigError) as err:
         validate_config(composed("data=synthetic", override))
     assert needle in str(err.value), str(err.value)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("tvm") is not None, reason="tvm is installed here")
+def test_a_compile_backend_whose_library_is_missing_is_refused_before_training(composed):
+    """model.compile=tvm was listed, accepted, and failed after the data was read and a step ran."""
+    with pytest.raises(ConfigError) as err:
+        validate_config(composed("data=synthetic", "model.compile=tvm"))
+    assert "model.compile='tvm'" in str(err.value) and "tvm" not in str(err.value).split("backend (")[1]
 
 
 def test_data_dirs_must_exist_unless_a_builder_may_create_them(composed, tmp_path):

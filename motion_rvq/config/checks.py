@@ -72,12 +72,15 @@ def _check_trainer(trainer: dict[str, Any]) -> None:
     if steps == 0:
         schema.fail("trainer.max_steps", steps, "expected a step count >= 1 (or -1 with trainer.max_epochs)")
     precisions = [value for literal in get_args(_PRECISION_INPUT) for value in get_args(literal)]
+    # half weights (16-true, bf16-true, transformer-engine) would take the EMA codebooks out of float32
+    precisions = [p for p in precisions if not str(p).endswith("-true") or str(p) in ("32-true", "64-true")]
+    precisions = [p for p in precisions if not str(p).startswith("transformer-engine")]
     interval = "expected training batches (an integer >= 1) or an epoch fraction in (0, 1]"
     checks = {  # for the keys given, in this order
         "val_check_interval": schema.that(lambda v: (schema.integer(v) and v >= 1) or (isinstance(v, float) and 0 < v <= 1), interval, True),
         "check_val_every_n_epoch": schema.at_least(1, optional=True),
         **dict.fromkeys(("log_every_n_steps", "num_nodes", "accumulate_grad_batches"), schema.at_least(1)),
-        "precision": schema.that(lambda p: p in precisions, "expected 32-true, bf16-mixed, 16-mixed (or another Lightning precision)"),
+        "precision": schema.that(lambda p: p in precisions, "expected 32-true, bf16-mixed, 16-mixed or 64-true (not half weights: the EMA codebooks stay float32)"),
         "gradient_clip_val": schema.within(0.0, optional=True),
         "devices": schema.that(lambda d: d == "auto" or (schema.integer(d) and d >= -1 and d != 0) or isinstance(d, (str, list)),
                                "expected 'auto', a count >= 1, -1 (all) or a list of device ids"),

@@ -10,6 +10,7 @@ added or a deleted key as in a plain YAML group, and the checks name it.
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import math
 from collections.abc import Callable, Mapping
@@ -88,6 +89,25 @@ def build(schema: Any, given: Mapping[str, Any]) -> Any:
     return schema(**given)
 
 
+def allow_recompiles(count: int) -> None:
+    """Let torch.compile keep at least `count` graphs of one function. The step has one per
+    quantization-dropout depth in training and one for validation (Q + 1), per module in the
+    process; past dynamo's default of 8, `fullgraph=True` makes the next depth a hard error
+    (FailOnRecompileLimitHit) mid-training. Only ever raised, process-wide."""
+    config = torch._dynamo.config
+    name = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"  # torch < 2.6
+    if getattr(config, name) < count:
+        setattr(config, name, count)
+
+
+BACKEND_LIBRARIES = {
+    "tvm": "tvm",
+    "openxla": "torch_xla",
+    "onnxrt": "onnxruntime",
+    "tensorrt": "torch_tensorrt",
+}
+
+
 def compile_backend(value: Any) -> str | None:
     """The `model.compile` setting -> the torch.compile backend of the training step, or None.
 
@@ -96,7 +116,11 @@ def compile_backend(value: Any) -> str | None:
     """
     if value is None or isinstance(value, bool):
         return "inductor" if value else None
-    backends = sorted({*torch.compiler.list_backends(), "eager", "aot_eager"})  # + the debugging ones
+    listed = {*torch.compiler.list_backends(), "eager", "aot_eager"}  # + the debugging ones
+    # those that need a library of their own, where it is missing: they would fail at the first step
+    backends = sorted(
+        b for b in listed if b not in BACKEND_LIBRARIES or importlib.util.find_spec(BACKEND_LIBRARIES[b])
+    )
     if isinstance(value, str) and value in backends:
         return value
     raise ConfigError(

@@ -6,6 +6,7 @@ lives here and in the other modules of motion_rvq.training.
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from dataclasses import asdict
@@ -33,6 +34,8 @@ from motion_rvq.model import RVQVAE
 from motion_rvq.model.quantizer import QuantizerStats, code_perplexity, code_usage
 from motion_rvq.training.guard import LossGuard
 from motion_rvq.training.scalars import StepScalars
+
+log = logging.getLogger(__name__)
 
 LOSS_TERMS = ("loss", "rec", "global", "vel", "commit")
 # validation: each term's sum over the set and what it is a mean over (frames, frame pairs, latent steps)
@@ -99,17 +102,6 @@ def adamw(params: list[torch.nn.Parameter], **kwargs: Any) -> torch.optim.AdamW:
         return torch.optim.AdamW(params, fused=True, **kwargs)
     except (RuntimeError, ValueError, TypeError):
         return torch.optim.AdamW(params, **kwargs)
-
-
-def allow_recompiles(count: int) -> None:
-    """Let torch.compile keep at least `count` graphs of one function. The step has one per
-    quantization-dropout depth in training and one for validation (Q + 1), per module in the
-    process; past dynamo's default of 8, `fullgraph=True` makes the next depth a hard error
-    (FailOnRecompileLimitHit) mid-training. Only ever raised, process-wide."""
-    config = torch._dynamo.config
-    name = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"  # torch < 2.6
-    if getattr(config, name) < count:
-        setattr(config, name, count)
 
 
 class RVQVAEModule(L.LightningModule):
@@ -180,6 +172,7 @@ class RVQVAEModule(L.LightningModule):
         self.validations = 0
         self._fid_now = False
         self._compiled_step = None
+        self._graphs: set[tuple[bool, int | None]] = set()  # (training, depth) compiled so far
         self._last_loss: dict[str, Tensor] | None = None
         self._scalars = StepScalars()  # the training step's scalars, to the loggers
         self._loss_guard = LossGuard()  # a non-finite loss: the update skipped on the device, then a stop
@@ -190,10 +183,11 @@ class RVQVAEModule(L.LightningModule):
         parallelism the collectives run eagerly between graphs."""
         if self.compile_backend is None or self._compiled_step is not None:
             return
+        from motion_rvq.config.schema import allow_recompiles  # beside compile_backend
+
         world = self._trainer.world_size if self._trainer is not None else 1
         allow_recompiles(4 * (self.model.num_quantizers + 1))
-        # inductor's own random numbers (the restarts' draw) differ from eager's: take torch's
-        options = {"fallback_random": True} if self.compile_backend == "inductor" else None
+        options = {"fallback_random": True} if self.compile_backend == "inductor" else None  # eager's draws
         self._compiled_step = torch.compile(
             self._model_step, backend=self.compile_backend, fullgraph=world == 1, options=options
         )
@@ -241,6 +235,12 @@ class RVQVAEModule(L.LightningModule):
             # compiled, always the masked path: one graph per dropout depth, not two
             mask = batch["mask"] if batch.get(PADDED, True) or step is not self._model_step else None
         num_active = self.model.quantizer.draw_num_active() if self.model.training else None
+        if step is not self._model_step and (graph := (self.model.training, num_active)) not in self._graphs:
+            self._graphs.add(graph)  # a first compile takes minutes on a CPU: said, not a frozen bar
+            what = f"the training step at dropout depth {num_active}" if self.model.training else "validation"
+            log.info(
+                f"model.compile: compiling {what}, graph {len(self._graphs)} of {self.model.num_quantizers + 1}"
+            )
         recon, total, parts, counts, restarted, active = step(motion, mask, num_active)
         return recon, QuantizerStats(list(counts), list(restarted)), active, total, parts, mask
 
