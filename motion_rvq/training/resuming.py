@@ -179,7 +179,9 @@ def resume_checkpoint(
     if path != last and last.is_file() and rank_zero:
         os.replace(last, last.with_name(f"{LAST_CKPT}.bad"))
     if rejected:
-        log.warning("resume_fallback: resuming from %s", path)
+        log.warning("resume_fallback: resuming from %s (step %d)", path, step)
+    elif path != last:
+        log.warning("resume: %s is missing; resuming from %s (step %d)", last, path, step)
     return str(path), step
 
 
