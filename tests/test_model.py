@@ -287,7 +287,10 @@ def test_quantizer_runs_in_float32_under_autocast():
         (lambda m: small_model(downsampling_ratio=0), ["downsampling_ratio=0"]),
         (lambda m: small_model(decay=1.0), ["decay=1.0", "[0.0, 1.0)"]),
         (lambda m: small_model(quantization_dropout=1.5), ["quantization_dropout=1.5"]),
-        (lambda m: m.decode_from_tokens([torch.full((1, 4), 40)]), ["[0, 32)"]),
+        (
+            lambda m: m.decode_from_tokens([torch.full((1, 4), 40)]),
+            ["[0, 32)", "layer 0 has 40 at sequence 0, step 0"],
+        ),
         (
             lambda m: m.decode_from_tokens([torch.full((1, 4), 1.5)]),
             ["tokens[0]", "torch.float32", "integer"],

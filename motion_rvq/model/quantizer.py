@@ -719,13 +719,17 @@ class ResidualVectorQuantizer(nn.Module):
         real = first >= 0
         b, n = first.shape
         quantized = None
-        for layer, idx in zip(self.layers, tokens, strict=False):
+        for i, (layer, idx) in enumerate(zip(self.layers, tokens, strict=False)):
             if tuple(idx.shape) != (b, n):
                 raise ValueError(f"token layers differ in shape: {tuple(idx.shape)} vs {(b, n)}")
             if check_values:
-                flat = idx[real]
-                if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= layer.num_embeddings):
-                    raise ValueError(f"token values must lie in [0, {layer.num_embeddings}) at real steps")
+                bad = real & ((idx < 0) | (idx >= layer.num_embeddings))
+                if bool(bad.any()):
+                    row, step = (int(v) for v in bad.nonzero()[0])
+                    raise ValueError(
+                        f"token values must lie in [0, {layer.num_embeddings}) at real steps: layer {i} has "
+                        f"{int(idx[row, step])} at sequence {row}, step {step}"
+                    )
             codes = layer.code_table(True).index_select(
                 0, idx.masked_fill(~real, layer.num_embeddings).reshape(-1)
             )
