@@ -220,6 +220,21 @@ def test_a_new_run_from_a_checkpoint_with_nothing_left_to_train_is_refused(smoke
     )
 
 
+def test_a_fallback_resume_from_the_best_checkpoint_keeps_one_best(commands):
+    """Lightning never deletes the checkpoint a fit resumed from: after resume_fallback took the
+    best one, it stayed beside the next best. (The demo data's model improves from step 20 to 30.)"""
+    every = ["callbacks.progress_bar=none", "trainer.val_check_interval=10", "eval_train_split=false"]
+    first = commands("motion-rvq-train", "trainer.max_steps=20", *every)
+    run = first.run_dir
+    for name in ("last.ckpt", "previous.ckpt"):
+        (run / "checkpoints" / name).unlink(missing_ok=True)
+    (old,) = glob.glob(str(run / "checkpoints" / "best-*.ckpt"))
+    proc = commands("motion-rvq-train", f"resume={run}", "trainer.max_steps=30", "resume_fallback=true")
+    assert f"resuming from {old}" in proc.stdout + proc.stderr
+    best = glob.glob(str(run / "checkpoints" / "best-*.ckpt"))
+    assert best == [str(run / "checkpoints" / "best-step000030.ckpt")], best
+
+
 def test_a_copied_run_dir_resumes_with_its_best_checkpoint_record(smoke_run, commands, tmp_path):
     """ModelCheckpoint drops its record where the directory moved: the resumed copy would keep the
     old best beside a new one, and compare the next validations with nothing."""

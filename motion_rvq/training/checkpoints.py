@@ -208,6 +208,14 @@ class BestCheckpoint(L.pytorch.callbacks.ModelCheckpoint):
                     score,
                 )
 
+    def _should_remove_checkpoint(self, trainer: L.Trainer, previous: str, current: str) -> bool:
+        """Also the best checkpoint a run resumed from (resume_fallback), which ModelCheckpoint
+        keeps: one best in the directory, as the uninterrupted run has."""
+        ours = self.dirpath is not None and Path(previous).parent == Path(self.dirpath)
+        if ours and previous != current and Path(previous).name.startswith(BEST_CKPT.split("{")[0]):
+            return True
+        return super()._should_remove_checkpoint(trainer, previous, current)
+
     @property
     def state_key(self) -> str:
         """ModelCheckpoint's own key, so that checkpoints written before this class resume alike."""
