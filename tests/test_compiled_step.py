@@ -255,3 +255,19 @@ def test_a_compiled_module_trains_at_every_dropout_depth_padded_or_not_then_vali
     with torch.no_grad():
         module._forward(full)
     assert counters["stats"]["unique_graphs"] == depth + 1
+
+
+def test_an_unpadded_batch_takes_the_unmasked_path_eagerly_and_the_masked_one_compiled():
+    """The check compared the step with `self._model_step`, a new bound method at each access:
+    every eager batch took the masked path (the same numbers, the slower path)."""
+    from datamodules.resident import PADDED
+
+    module = initialised_module()
+    motion = torch.randn(4, 32, 263)
+    unpadded = {"motion": motion, "mask": torch.ones(4, 32, dtype=torch.bool), PADDED: False}
+    assert module._forward(unpadded)[-1] is None
+    padded = {**unpadded, PADDED: True}
+    assert torch.equal(module._forward(padded)[-1], padded["mask"])
+    module.compile_backend = "aot_eager"
+    module.configure_model()
+    assert torch.equal(module._forward(unpadded)[-1], unpadded["mask"]), "compiled: one graph per depth"

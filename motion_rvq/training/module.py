@@ -229,15 +229,15 @@ class RVQVAEModule(L.LightningModule):
     def _forward(self, batch: dict[str, Any], lengths: Tensor | None = None):
         motion = batch["motion"].transpose(1, 2)  # (B, D, N)
         step = self._step_function()
+        compiled = step is self._compiled_step  # (a bound method is a new object at each access)
         if lengths is not None:
             mask = frames_mask(lengths, motion.shape[-1])
-        else:  # without the host's word, the masked path: the same numbers, no device read
-            # compiled, always the masked path: one graph per dropout depth, not two
-            mask = batch["mask"] if batch.get(PADDED, True) or step is not self._model_step else None
+        else:  # without the host's word, or compiled (one graph per depth, not two): the masked path
+            mask = batch["mask"] if batch.get(PADDED, True) or compiled else None
         num_active = self.model.quantizer.draw_num_active() if self.model.training else None
-        if step is not self._model_step and (graph := (self.model.training, num_active)) not in self._graphs:
+        if compiled and (graph := (self.model.training, num_active)) not in self._graphs:
             self._graphs.add(graph)  # a first compile takes minutes on a CPU: said, not a frozen bar
-            what = f"the training step at dropout depth {num_active}" if self.model.training else "validation"
+            what = f"training at dropout depth {num_active}" if self.model.training else "validation"
             log.info(
                 f"model.compile: compiling {what}, graph {len(self._graphs)} of {self.model.num_quantizers + 1}"
             )
