@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from datamodules.names import name_problem
+from datamodules.names import list_file_text, name_problem
 from datamodules.npy import BadMotionFile, MotionDataError, finite_problem, one_line, read_motion
 
 MOTION_DIR = "new_joint_vecs"
@@ -66,10 +66,10 @@ def read_split(data_dir: Path, split: str) -> list[str]:
             f"split file {path} not found: expected one motion name per line "
             f"(HumanML3D layout: DATA_DIR/train.txt, val.txt, test.txt)"
         )
-    try:  # a byte-order mark (Windows editors' "UTF-8 with BOM") is not part of the first name
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise MotionDataError(f"split file {path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
+    try:
+        text = list_file_text(path)
+    except ValueError as e:
+        raise MotionDataError(f"split file {e}") from None
     names = []
     for number, line in enumerate(text.splitlines(), start=1):
         if line.strip():

@@ -34,3 +34,12 @@ def name_problem(name: str) -> str | None:
 def inside(path: str | os.PathLike, root: str | os.PathLike) -> bool:
     """True when `path`, symbolic links resolved, lies inside the directory `root` (resolved too)."""
     return Path(path).resolve().is_relative_to(Path(root).resolve())
+
+
+def list_file_text(path: Path) -> str:
+    """The text of a list of names (a split file): UTF-8, a byte-order mark (Windows editors' "UTF-8
+    with BOM") not part of the first name; else a ValueError "<path> is not UTF-8 text (...)"."""
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start})") from None

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from datamodules.cache import SPLITS
+from datamodules.names import list_file_text
 from datamodules.npy import MotionDataError
 
 
@@ -87,10 +88,10 @@ def read_split_dir(split_dir: Path) -> dict[str, tuple[str, Path, int]]:
         path = split_dir / f"{split}.txt"
         if not path.is_file():
             continue
-        try:  # a byte-order mark (Windows editors' "UTF-8 with BOM") is not part of the first entry
-            text = path.read_text(encoding="utf-8-sig")
-        except UnicodeDecodeError as e:
-            raise PrepareError(f"{path} is not UTF-8 text ({e.reason} at byte {e.start})") from None
+        try:
+            text = list_file_text(path)
+        except ValueError as e:
+            raise PrepareError(str(e)) from None
         for number, line in enumerate(text.splitlines(), start=1):
             entry = line.strip()
             if not entry or entry.startswith("#"):

@@ -59,11 +59,10 @@ def validate_config(cfg: DictConfig) -> None:
 
 
 def _check_trainer(trainer: dict[str, Any]) -> None:
-    import lightning as L
     from lightning.fabric.connector import _PRECISION_INPUT  # the precisions Lightning accepts
 
     skip = ("self", "logger", "callbacks", "plugins")
-    schema.known("trainer", trainer, [p for p in inspect.signature(L.Trainer).parameters if p not in skip])
+    schema.known("trainer", trainer, [p for p in trainer_parameters() if p not in skip])
     steps, epochs = trainer.get("max_steps", -1), trainer.get("max_epochs")
     schema.at_least(-1)("trainer.max_steps", steps)
     schema.at_least(-1, optional=True)("trainer.max_epochs", epochs)
@@ -242,11 +241,11 @@ def overrides_parser() -> Any:
     return OverridesParser.create()
 
 
-def trainer_parameters() -> set[str]:
-    """The arguments of Lightning's Trainer (what `trainer.<arg>=` may set)."""
+def trainer_parameters() -> list[str]:
+    """The arguments of Lightning's Trainer, in its order (what `trainer.<arg>=` may set)."""
     import lightning as L
 
-    return set(inspect.signature(L.Trainer.__init__).parameters) - {"self"}
+    return list(inspect.signature(L.Trainer).parameters)
 
 
 def checked_hydra_main(command: str, config_dir: str, config_name: str, main: Any) -> None:
